@@ -1,0 +1,5 @@
+import sys
+
+from keydance.cli import main
+
+sys.exit(main())

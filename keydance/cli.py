@@ -1,0 +1,136 @@
+"""The ``keydance`` command: parse arguments, call the library, print. Nothing here is
+needed to use keydance from Python."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from keydance.errors import KeydanceError
+
+
+def _convert(args) -> None:
+    from keydance.io import load_motion, save_motion
+
+    motion = load_motion(args.input, skeleton=args.skeleton, drop_joints=args.drop_joints)
+    save_motion(motion, args.output, inputs=[args.input])
+
+
+def _features(args) -> None:
+    import numpy as np
+
+    from keydance.errors import atomic_write, check_output_path
+    from keydance.features import motion_features
+    from keydance.io import load_motion, require_skeleton
+
+    out = check_output_path(args.output, [args.input])
+    if out.suffix.lower() != ".npz":
+        raise KeydanceError("features output must end in .npz", out)
+    motion = load_motion(args.input, skeleton=args.skeleton)
+    skel = require_skeleton(motion)
+    feats = motion_features(motion, skel)
+    with atomic_write(out) as fh:
+        np.savez_compressed(fh, joints=np.array(skel.joints), skeleton=np.array(skel.name),
+                            fps=np.float64(motion.fps), **feats.as_dict())
+
+
+def _info(args) -> None:
+    path = Path(args.file)
+    if path.suffix.lower() == ".pt":
+        from keydance.checkpoint import checkpoint_info
+
+        info = checkpoint_info(path)
+    else:
+        from keydance.io import load_motion
+
+        motion = load_motion(path, skeleton=args.skeleton)
+        info = dict(file=str(path), frames=motion.num_frames, fps=round(motion.fps, 6),
+                    duration_s=round(motion.num_frames / motion.fps, 4), joints=motion.num_joints,
+                    joint_names=motion.joints, rotations=motion.has_rotations,
+                    skeleton=motion.skeleton.name if motion.skeleton else None)
+    if args.json:
+        print(json.dumps(info, indent=1))
+    else:
+        for k, v in info.items():
+            if isinstance(v, list) and len(v) > 8:
+                v = ", ".join(map(str, v[:8])) + f", ... ({len(v)})"
+            print(f"{k:>12}: {v}")
+
+
+def _prepare(args) -> None:
+    from keydance.data import prepare
+
+    index = prepare(args.data, args.output, skeleton=args.skeleton, test_fraction=args.test_fraction,
+                    seed=args.seed, progress=not args.quiet)
+    n_train = sum(c["split"] == "train" for c in index["clips"])
+    print(f"{len(index['clips'])} clips ({n_train} train, {len(index['clips']) - n_train} test, "
+          f"{index['_reused']} reused) -> {args.output}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="keydance", description="Dance in-betweening from keyframes "
+                                "(Pan et al., Pacific Graphics 2021).")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("convert", help="convert a motion file (BVH, melody JSON, .npz) to .npz or .bvh")
+    c.add_argument("input")
+    c.add_argument("-o", "--output", required=True)
+    c.add_argument("--skeleton")
+    c.add_argument("--drop-joints", metavar="REGEX", help="remove joints whose names match")
+    c.set_defaults(func=_convert)
+
+    f = sub.add_parser("features", help="per-frame features of a clip to .npz")
+    f.add_argument("input")
+    f.add_argument("-o", "--output", required=True)
+    f.add_argument("--skeleton")
+    f.set_defaults(func=_features)
+
+    i = sub.add_parser("info", help="describe a motion file or checkpoint")
+    i.add_argument("file")
+    i.add_argument("--json", action="store_true")
+    i.add_argument("--skeleton")
+    i.set_defaults(func=_info)
+
+    pr = sub.add_parser("prepare", help="features for every clip, split and statistics, into a cache")
+    pr.add_argument("data", nargs="+")
+    pr.add_argument("-o", "--output", required=True, metavar="CACHE")
+    pr.add_argument("--skeleton")
+    pr.add_argument("--test-fraction", type=float, default=0.2)
+    pr.add_argument("--seed", type=int, default=0)
+    pr.add_argument("--quiet", action="store_true")
+    pr.set_defaults(func=_prepare)
+
+    for register in _EXTRA:
+        register(sub)
+    return p
+
+
+_EXTRA: list = []  # heavier commands register themselves here (see keydance/commands.py)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from keydance import commands  # noqa: F401  (registers train, synthesize, ...; imports no torch)
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if not args.debug else logging.DEBUG,
+                        format="%(levelname)s %(message)s")
+    try:
+        result = args.func(args)
+    except KeydanceError as err:
+        if args.debug:
+            raise
+        print(f"keydance: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("keydance: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,5 @@
+"""Registration of the heavier commands; their modules (and torch) load only when run."""
+
+from __future__ import annotations
+
+from keydance import cli
