@@ -1,0 +1,90 @@
+"""`keydance prepare`: per-clip feature files, a seeded 80/20 split by clip, statistics from the
+training clips, and a rerun that reuses the cache."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import MELODY, needs_data, run_cli
+from keydance.data import load_clips, read_index, split_clips
+
+# the five smallest melody sequences, read in place (never copied)
+DANCES = ["DANCE_W_24", "DANCE_W_22", "DANCE_W_23", "DANCE_W_18", "DANCE_W_10"]
+
+
+def _prepare(cache, *extra):
+    proc = run_cli("prepare", *[MELODY / d for d in DANCES], "-o", cache, "--quiet", *extra)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.strip().splitlines()[-1]
+
+
+def _mtimes(cache):
+    return {p.name: p.stat().st_mtime_ns for p in sorted((cache / "clips").glob("*.npz"))}
+
+
+@needs_data
+def test_prepare_split_stats_and_reuse(tmp_path):
+    cache = tmp_path / "cache"
+    line = _prepare(cache)
+    assert line.startswith("5 clips (4 train, 1 test, 0 reused)"), line
+    index = json.loads((cache / "index.json").read_text())
+    assert index["seed"] == 0 and index["test_fraction"] == 0.2
+    assert index["skeleton"]["name"] == "melody"
+    clips = index["clips"]
+    assert sorted(c["source"].split("/")[-1] for c in clips) == sorted(DANCES)
+    assert len({c["name"] for c in clips}) == 5
+    # the split is by clip, seeded, and the documented function reproduces it
+    split = {c["name"]: c["split"] for c in clips}
+    assert sorted(split.values()) == ["test", "train", "train", "train", "train"]
+    assert split == split_clips(list(split), 0.2, 0)
+    for c in clips:
+        assert (cache / c["file"]).is_file()
+        assert c["fps"] == 25.0
+    # statistics come from the training clips only
+    train = load_clips(cache, split="train")
+    assert len(train) == 4 and len(load_clips(cache, split="test")) == 1
+    stats = index["stats"]
+    for key in ("velocity_factors", "root_position", "local_positions"):
+        cat = np.concatenate([getattr(c.features, key) for c in train]).astype(np.float64)
+        np.testing.assert_allclose(stats[key + "_mean"], cat.mean(axis=0), rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(stats[key + "_std"], cat.std(axis=0), rtol=1e-4, atol=1e-4)
+    assert np.array(stats["local_positions_mean"]).shape == (20, 3)
+    assert all(c.features.local_positions.shape[1:] == (20, 3) for c in train)
+
+    # a rerun reuses every clip file untouched and gives the same split
+    before = _mtimes(cache)
+    line = _prepare(cache)
+    assert "5 reused" in line, line
+    assert _mtimes(cache) == before
+    assert {c["name"]: c["split"] for c in read_index(cache)["clips"]} == split
+
+
+def test_split_is_seeded_and_by_clip():
+    names = [f"clip{i:02d}" for i in range(50)]
+    a = split_clips(names, 0.2, seed=7)
+    assert a == split_clips(list(reversed(names)), 0.2, seed=7)  # input order does not matter
+    assert sum(v == "test" for v in a.values()) == 10
+    others = [split_clips(names, 0.2, seed=s) for s in range(8, 12)]
+    assert any(o != a for o in others)
+    assert split_clips(["only"], 0.2, seed=0) == {"only": "train"}
+    assert sorted(split_clips(["a", "b"], 0.2, seed=0).values()) == ["test", "train"]
+
+
+def test_prepare_errors_are_one_line(tmp_path):
+    proc = run_cli("prepare", tmp_path / "nothing-here", "-o", tmp_path / "cache", "--quiet")
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1 and "nothing-here" in proc.stderr
+    empty = tmp_path / "empty-folder"
+    empty.mkdir()
+    proc = run_cli("prepare", empty, "-o", tmp_path / "cache", "--quiet")
+    assert proc.returncode == 2 and "no motion clips" in proc.stderr
+
+
+def test_read_index_refuses_a_non_cache(tmp_path):
+    from keydance.errors import KeydanceError
+
+    with pytest.raises(KeydanceError, match="index.json"):
+        read_index(tmp_path)
