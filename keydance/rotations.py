@@ -9,22 +9,46 @@ degrees. Y is up everywhere; the facing angle is about +Y, measured from +Z towa
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+# scipy.spatial costs about 0.35 s to import, more than reading a whole BVH file, so the two
+# helpers on the read path (Euler -> quaternion -> matrix) are plain numpy and scipy is imported
+# only inside the helpers that need it (writing BVH, re-parenting joints).
+
+
+def _quat_mul_xyzw(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of (..., 4) xyzw quaternions (rotation b first, then a)."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ], -1)
 
 
 def euler_to_quat_xyzw(angles_deg: np.ndarray, order: str) -> np.ndarray:
-    """(..., len(order)) degrees, intrinsic ``order`` -> (..., 4) quaternions xyzw."""
+    """(..., len(order)) degrees, intrinsic ``order`` -> (..., 4) quaternions xyzw.
+
+    Intrinsic ``"ZXY"`` is R = Rz(a0) @ Rx(a1) @ Ry(a2), so q = qz * qx * qy.
+    """
+    angles_deg = np.asarray(angles_deg, np.float64)
     shape = angles_deg.shape[:-1]
-    if len(order) == 0:
-        out = np.zeros(shape + (4,))
-        out[..., 3] = 1.0
-        return out
-    rot = Rotation.from_euler(order.upper(), angles_deg.reshape(-1, len(order)), degrees=True)
-    return rot.as_quat().reshape(shape + (4,))
+    out = np.zeros(shape + (4,))
+    out[..., 3] = 1.0
+    half = np.deg2rad(angles_deg) / 2
+    for k, axis in enumerate(order.upper()):
+        q = np.zeros(shape + (4,))
+        q[..., "XYZ".index(axis)] = np.sin(half[..., k])
+        q[..., 3] = np.cos(half[..., k])
+        out = _quat_mul_xyzw(out, q)
+    return out
 
 
 def quat_xyzw_to_euler(quat: np.ndarray, order: str) -> np.ndarray:
     """(..., 4) xyzw -> (..., 3) degrees in the intrinsic ``order`` (three axes)."""
+    from scipy.spatial.transform import Rotation
+
     shape = quat.shape[:-1]
     rot = Rotation.from_quat(quat.reshape(-1, 4))
     # scipy warns on gimbal lock and still returns a valid decomposition.
@@ -37,13 +61,21 @@ def quat_xyzw_to_euler(quat: np.ndarray, order: str) -> np.ndarray:
 
 
 def quat_xyzw_to_matrix(quat: np.ndarray) -> np.ndarray:
-    """(..., 4) xyzw -> (..., 3, 3)."""
-    shape = quat.shape[:-1]
-    return Rotation.from_quat(quat.reshape(-1, 4)).as_matrix().reshape(shape + (3, 3))
+    """(..., 4) xyzw (normalised here) -> (..., 3, 3)."""
+    q = np.asarray(quat, np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
 
 
 def matrix_to_quat_xyzw(matrix: np.ndarray) -> np.ndarray:
     """(..., 3, 3) -> (..., 4) xyzw."""
+    from scipy.spatial.transform import Rotation
+
     shape = matrix.shape[:-2]
     return Rotation.from_matrix(matrix.reshape(-1, 3, 3)).as_quat().reshape(shape + (4,))
 
