@@ -3,3 +3,52 @@
 from __future__ import annotations
 
 from keydance import cli
+
+
+def _train(args) -> None:
+    import torch
+
+    from keydance.model import build_config
+    from keydance.train import train
+
+    torch.set_num_threads(args.threads) if args.threads else None
+    cfg = build_config(args.preset, args.config, args.ablation, args.seed)
+    summary = train(cfg, args.data, args.out, max_steps=args.max_steps, resume=args.resume,
+                    device=args.device, progress=not args.quiet, skeleton=args.skeleton)
+    import os
+
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"step {summary['step']}, epoch {summary['epoch']}, best validation LRP "
+              f"{summary['best_val']:.2f} -> {summary['run']}")
+
+
+def _plot_training(args) -> None:
+    from keydance.render import plot_training
+
+    out = plot_training(args.run, args.output)
+    print(out)
+
+
+def register(sub) -> None:
+    t = sub.add_parser("train", help="train the network (also under torchrun for DDP)")
+    t.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
+    t.add_argument("--config", help="TOML or JSON file of overrides, e.g. {\"train\": {\"lr\": 0.001}}")
+    t.add_argument("--data", nargs="+", required=True, help="data folders, clips or a prepared cache")
+    t.add_argument("--out", required=True, metavar="RUN")
+    t.add_argument("--max-steps", type=int)
+    t.add_argument("--resume", action="store_true")
+    t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    t.add_argument("--seed", type=int)
+    t.add_argument("--ablation", choices=("one_lstm", "condition_fc", "one_decoder", "no_vfac", "no_key_loss"))
+    t.add_argument("--skeleton")
+    t.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=_train)
+
+    p = sub.add_parser("plot-training", help="draw a run's loss and validation curves to a PNG")
+    p.add_argument("run")
+    p.add_argument("-o", "--output", help="PNG path (default RUN/training.png)")
+    p.set_defaults(func=_plot_training)
+
+
+cli._EXTRA.append(register)

@@ -1,0 +1,169 @@
+"""Typed configuration of the network and of training, with the two presets.
+
+``paper`` is every size the paper gives (section 3.4). ``cpu`` keeps the same topology with
+narrower layers so that a whole curriculum trains in about an hour on a 2-core CPU; see
+``PRESET_NOTES`` for exactly what differs and why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from keydance.errors import KeydanceError
+
+ABLATIONS = ("one_lstm", "condition_fc", "one_decoder", "no_vfac", "no_key_loss")
+
+
+@dataclass
+class ModelConfig:
+    enc_hidden: tuple[int, int] = (512, 256)  # state, velocity encoders and target controller: FC 512, FC 256
+    dec_hidden: tuple[int, int] = (512, 256)  # root and state decoders: FC 512, FC 256, output
+    tf_heads: int = 8
+    tf_head_dim: int = 32  # d_model = heads * head_dim = 256
+    tf_ff: int = 256
+    tf_layers: int = 2  # encoder layers and decoder layers each
+    ctrl_out: int = 256  # final linear of each controller
+    window: int = 7  # u, centred on t+1
+    lstm_hidden: int = 256
+    # ablations of the paper's section 4.2 (all False = the whole model)
+    one_lstm: bool = False
+    condition_fc: bool = False
+    one_decoder: bool = False
+    no_vfac: bool = False
+    # SPEC 8 option (off = the paper's network): predict an offset from the interpolated pose.
+    interp_prior: bool = False
+
+    @property
+    def d_model(self) -> int:
+        return self.tf_heads * self.tf_head_dim
+
+
+@dataclass
+class LossConfig:
+    w_rec: float = 0.3
+    w_con: float = 0.2
+    w_root: float = 0.15
+    w_key: float = 0.2
+    w_vfac: float = 0.15
+    key_frames: int = 5  # m
+    # Geometric losses (bone, contact, velocity, root, key, vfac) are measured in this unit so
+    # their magnitudes are comparable to the z-scored reconstruction loss.
+    length_unit_cm: float = 10.0
+
+
+@dataclass
+class TrainConfig:
+    lr: float = 1e-4
+    batch_size: int = 128
+    min_len_start: int = 5
+    max_len_start: int = 5
+    max_len_growth: int = 1  # per epoch
+    min_len_growth: int = 4  # every min_len_every epochs
+    min_len_every: int = 5
+    max_len_stop: int = 70  # training ends when max_len passes this
+    batches_per_epoch: int = 0  # 0 = one pass over the training windows (the paper's epoch)
+    window_stride: int = 1  # start-frame stride when enumerating a paper epoch's windows
+    ss_decay: float = 0.9  # scheduled sampling: beta = ss_decay ** epoch
+    ss_min: float = 0.0
+    mirror: bool = True
+    val_lengths: tuple[int, ...] = (10, 30, 50)
+    val_stride: int = 25
+    val_max_windows: int = 256
+    log_every: int = 10
+    checkpoint_every: int = 50  # steps
+    grad_clip: float = 1.0
+    no_key_loss: bool = False
+    seed: int = 0
+
+
+@dataclass
+class RunConfig:
+    preset: str = "paper"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    ablation: str | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RunConfig":
+        cfg = cls()
+        _apply(cfg, d, "config")
+        return cfg
+
+
+PRESET_NOTES = {
+    "paper": "every size the paper gives; for GPUs",
+    "cpu": ("same topology; Transformer width 64 (8 heads of 8, feed-forward 64, controller "
+            "output 128), FC layers 256/128, LSTMs 128 (so the position encoder is 256 wide); learning rate 1e-3 "
+            "instead of 1e-4 and 40 batches of 64 per epoch, because an hour on 2 cores is ~1% "
+            "of the paper's 43 GPU hours of updates"),
+}
+
+
+def preset(name: str) -> RunConfig:
+    if name == "paper":
+        return RunConfig(preset="paper")
+    if name == "cpu":
+        m = ModelConfig(enc_hidden=(256, 128), dec_hidden=(256, 128), tf_heads=8,
+                        tf_head_dim=8, tf_ff=64, ctrl_out=128, lstm_hidden=128)
+        t = TrainConfig(lr=1e-3, batch_size=64, batches_per_epoch=40, checkpoint_every=50)
+        return RunConfig(preset="cpu", model=m, train=t)
+    raise KeydanceError(f"unknown preset {name!r}; choose cpu or paper")
+
+
+def _apply(obj, updates: dict, where: str) -> None:
+    """Set dataclass fields from a nested dict, rejecting unknown keys."""
+    names = {f.name: f for f in dataclasses.fields(obj)}
+    for key, value in updates.items():
+        if key not in names:
+            raise KeydanceError(f"unknown config key {where}.{key}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise KeydanceError(f"config {where}.{key} must be a table")
+            _apply(current, value, f"{where}.{key}")
+        else:
+            if isinstance(current, tuple) and isinstance(value, list):
+                value = tuple(value)
+            setattr(obj, key, value)
+
+
+def build_config(preset_name: str, config_file: str | None = None, ablation: str | None = None,
+                 seed: int | None = None) -> RunConfig:
+    cfg = preset(preset_name)
+    if config_file:
+        path = Path(config_file)
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            raise KeydanceError("config file not found", path) from None
+        if path.suffix == ".toml":
+            import tomllib
+
+            try:
+                data = tomllib.loads(text)
+            except tomllib.TOMLDecodeError as err:
+                raise KeydanceError(f"not valid TOML ({err})", path) from None
+        else:
+            try:
+                data = json.loads(text)
+            except ValueError as err:
+                raise KeydanceError(f"not valid JSON ({err})", path) from None
+        _apply(cfg, data, "config")
+    if ablation:
+        if ablation not in ABLATIONS:
+            raise KeydanceError(f"unknown ablation {ablation!r}; choose from {', '.join(ABLATIONS)}")
+        cfg.ablation = ablation
+        if ablation == "no_key_loss":
+            cfg.train.no_key_loss = True
+        else:
+            setattr(cfg.model, ablation, True)
+    if seed is not None:
+        cfg.train.seed = seed
+    return cfg

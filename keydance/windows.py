@@ -1,0 +1,110 @@
+"""Transition windows cut from clips, in each transition's canonical frame, as torch batches.
+
+Canonical frame: keyframe k1's root moved to x = z = 0 and turned to face +Z; heights stay
+absolute. Facing angles are unwrapped along time so offsets never jump by 2 pi.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from keydance.data import Clip
+from keydance.features import Features, compute_features, positions_from_features
+from keydance.rotations import rotate_y
+from keydance.skeleton import Skeleton
+
+
+def mirror_features(f: Features, skeleton: Skeleton) -> Features:
+    """Left/right mirror image of a clip (x -> -x, left and right joints swapped)."""
+    pos = positions_from_features(f.root_position.astype(np.float64), f.facing_angle.astype(np.float64),
+                                  f.local_positions.astype(np.float64), skeleton.root_index)
+    pos = pos[:, skeleton.mirror_indices()] * np.array([-1.0, 1.0, 1.0])
+    m = compute_features(pos, skeleton)
+    return Features(**{k: v.astype(np.float32) for k, v in m.as_dict().items()})
+
+
+def canonical(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Put (B, L, ...) world-frame windows into each window's canonical frame (frame 0)."""
+    o1 = arrays["facing"][:, 0]
+    r1 = arrays["root"][:, 0].copy()
+    r1[:, 1] = 0.0
+    out = dict(arrays)
+    out["root"] = rotate_y((arrays["root"] - r1[:, None])[:, :, None], -o1[:, None])[:, :, 0]
+    fac = np.unwrap(arrays["facing"], axis=1)
+    out["facing"] = fac - fac[:, :1]
+    out["vel"] = rotate_y(arrays["vel"], -o1[:, None])
+    return out
+
+
+def gather(clips: list[Features], picks: list[tuple[int, int]], length: int) -> dict[str, np.ndarray]:
+    """World-frame arrays of frames k1..k1+length of (clip, k1) picks, stacked (B, length+1, ...)."""
+    def stack(key):
+        return np.stack([getattr(clips[c], key)[k:k + length + 1] for c, k in picks])
+
+    return dict(local=stack("local_positions"), root=stack("root_position"), facing=stack("facing_angle"),
+                contacts=stack("contacts"), vel=stack("velocities"), vfac=stack("velocity_factors"))
+
+
+def to_torch(arrays: dict[str, np.ndarray], device="cpu") -> dict[str, torch.Tensor]:
+    return {k: torch.as_tensor(np.asarray(v, np.float32), device=device) for k, v in arrays.items()}
+
+
+class WindowSampler:
+    """Random transitions of a given length from training clips (weighted by valid starts)."""
+
+    def __init__(self, clips: list[Clip], skeleton: Skeleton, mirror: bool = False):
+        self.skeleton = skeleton
+        self.features = [c.features for c in clips]
+        self.bones = [c.bone_lengths for c in clips]
+        if mirror:
+            self.features += [mirror_features(c.features, skeleton) for c in clips]
+            mi = skeleton.mirror_indices()
+            b = skeleton.bones
+            # A mirrored bone (child, parent) is the original bone of the mirrored joints.
+            lookup = {(int(c), int(p)): k for k, (c, p) in enumerate(b)}
+            perm = [lookup.get((int(mi[c]), int(mi[p])), k) for k, (c, p) in enumerate(b)]
+            self.bones += [bl[perm] for bl in self.bones[: len(clips)]]
+        self.lengths = np.array([f.num_frames for f in self.features])
+
+    def num_windows(self, length: int, stride: int = 1) -> int:
+        return int(np.maximum((self.lengths - length - 1) // stride + 1, 0).sum())
+
+    def sample(self, rng: np.random.Generator, batch: int, length: int) -> dict[str, np.ndarray]:
+        starts = np.maximum(self.lengths - length, 0)
+        if starts.sum() == 0:
+            from keydance.errors import KeydanceError
+
+            raise KeydanceError(f"no training clip is longer than {length} frames")
+        clip = rng.choice(len(self.features), size=batch, p=starts / starts.sum())
+        k1 = (rng.random(batch) * starts[clip]).astype(int)
+        picks = list(zip(clip.tolist(), k1.tolist()))
+        out = canonical(gather(self.features, picks, length))
+        out["bones"] = np.stack([self.bones[c] for c in clip])
+        return out
+
+
+def window_stats(sampler: WindowSampler, rng: np.random.Generator, samples: int = 2048,
+                 length: int = 70) -> dict[str, np.ndarray]:
+    """Normalisation statistics of canonical windows (stored in the model's buffers)."""
+    length = int(min(length, sampler.lengths.max() - 2))
+    w = sampler.sample(rng, samples, length)
+    eps = 1e-3
+    dl = np.diff(w["local"], axis=1)
+    dr = np.diff(w["root"], axis=1)
+    df = np.diff(w["facing"], axis=1)
+    h = 3
+    traj = []
+    for off in range(-h, h + 1):
+        if off:
+            i0, i1 = max(0, -off), min(length + 1, length + 1 - off)
+            traj.append((w["root"][:, i0 + off:i1 + off] - w["root"][:, i0:i1]).reshape(-1, 3))
+    return dict(
+        local_mean=w["local"].mean((0, 1)), local_std=w["local"].std((0, 1)) + eps,
+        dlocal_std=dl.std((0, 1)) + eps,
+        root_std=np.sqrt((w["root"] ** 2).mean((0, 1))) + eps,
+        droot_std=dr.std((0, 1)) + eps, dfacing_std=np.array([df.std() + eps]),
+        vel_std=w["vel"].std((0, 1)) + eps,
+        vfac_mean=w["vfac"].mean((0, 1)), vfac_std=w["vfac"].std((0, 1)) + eps,
+        traj_std=np.concatenate(traj).std(0) + eps,
+    )
