@@ -162,7 +162,11 @@ class KeydanceNet(nn.Module):
         a = (steps + 1).float() / N
         pos_code = self.position_encoder(torch.cat([centre / self.root_std, a[None, :, None].expand(B, N, 1)], -1))
         if cfg.interp_prior:
+            # The pose plain interpolation would give at t+1: local positions lerped between the
+            # keys, facing along the shorter arc, root on the given trajectory.
             interp = local[:, :1] + (local[:, N:N + 1] - local[:, :1]) * a[None, :, None, None]  # (B, N, J-1, 3)
+            turn = torch.remainder(facing[:, N] - facing[:, 0] + torch.pi, 2 * torch.pi) - torch.pi
+            interp_facing = facing[:, :1] + turn[:, None] * a[None]  # (B, N)
 
         H = cfg.lstm_hidden
         h1 = c1 = root.new_zeros(B, H)
@@ -197,10 +201,13 @@ class KeydanceNet(nn.Module):
             else:
                 ry, sy = self.root_decoder(top), self.state_decoder(top)
             J1 = (self.J - 1) * 3
-            base_local = interp[:, i] if cfg.interp_prior else cur["local"]
+            if cfg.interp_prior:
+                base_local, base_root, base_facing = interp[:, i], centre[:, i], interp_facing[:, i]
+            else:  # offsets from the current frame (SPEC 8)
+                base_local, base_root, base_facing = cur["local"], cur["root"], cur["facing"]
             nxt = dict(
-                root=cur["root"] + ry[:, :3] * self.droot_std,
-                facing=cur["facing"] + ry[:, 3] * self.dfacing_std[0],
+                root=base_root + ry[:, :3] * self.droot_std,
+                facing=base_facing + ry[:, 3] * self.dfacing_std[0],
                 local=base_local + sy[:, :J1].reshape(B, self.J - 1, 3) * self.dlocal_std,
                 vel=sy[:, J1:J1 + self.J * 3].reshape(B, self.J, 3) * self.vel_std,
             )

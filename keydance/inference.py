@@ -1,0 +1,92 @@
+"""Model inference on world-frame requests: keyframes and controls in, global positions out.
+
+Both ``keydance inbetween`` and ``keydance.synthesize`` go through ``generate``: it puts each
+request into its canonical frame (``keydance.windows.canonical``), runs the network in batches
+of equal length, and maps the result back to the world.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from keydance.features import compute_features
+from keydance.rotations import rotate_y
+from keydance.skeleton import Skeleton
+from keydance.windows import canonical, to_torch
+
+
+@dataclass
+class Request:
+    """One transition of N frames between two keyframes, world frame, skeleton joint order.
+
+    key1, key2: (J, 3) global cm poses of keyframes k1 and k2 = k1 + N.
+    trajectory: (N+1, 3) root positions for frames k1..k2 (index 0 and N should be the keys').
+    factors: (N+1, 5) velocity factors for frames k1..k2 (index 0 is not used as a control).
+    before: optional (J, 3) pose of frame k1-1, for the keyframe's velocity (else zero velocity).
+    """
+
+    key1: np.ndarray
+    key2: np.ndarray
+    trajectory: np.ndarray
+    factors: np.ndarray
+    before: np.ndarray | None = None
+
+    @property
+    def length(self) -> int:
+        return len(self.trajectory) - 1
+
+
+def request_arrays(reqs: list[Request], skeleton: Skeleton) -> dict[str, np.ndarray]:
+    """World-frame (B, N+1, ...) arrays in the layout ``keydance.windows.gather`` makes."""
+    N = reqs[0].length
+    B = len(reqs)
+    J = skeleton.num_joints
+    r = skeleton.root_index
+    out = dict(local=np.zeros((B, N + 1, J - 1, 3)), root=np.zeros((B, N + 1, 3)), facing=np.zeros((B, N + 1)),
+               contacts=np.zeros((B, N + 1, 4)), vel=np.zeros((B, N + 1, J, 3)), vfac=np.zeros((B, N + 1, 5)))
+    for b, q in enumerate(reqs):
+        prev = q.key1 if q.before is None else q.before
+        f = compute_features(np.stack([prev, q.key1, q.key2]), skeleton)
+        a = np.linspace(0.0, 1.0, N + 1)
+        d = np.angle(np.exp(1j * (f.facing_angle[2] - f.facing_angle[1])))  # shortest turn
+        out["facing"][b] = f.facing_angle[1] + a * d
+        out["local"][b] = f.local_positions[1] + a[:, None, None] * (f.local_positions[2] - f.local_positions[1])
+        out["root"][b] = q.trajectory
+        out["root"][b, 0] = q.key1[r]
+        out["root"][b, N] = q.key2[r]
+        out["vel"][b, 0] = q.key1 - prev
+        out["vfac"][b] = q.factors
+        # Keyframe contacts: the features' rule needs a clip; use speed and the lower of the keys.
+        feet = skeleton.contact_indices
+        low = np.minimum(q.key1[feet, 1], q.key2[feet, 1]).min()
+        for k, pose in ((0, q.key1), (N, q.key2)):
+            out["contacts"][b, k] = (pose[feet, 1] - low < skeleton.contact_height).astype(float)
+    return out
+
+
+@torch.no_grad()
+def generate(net, reqs: list[Request], skeleton: Skeleton, batch_size: int = 256, device="cpu") -> list[np.ndarray]:
+    """Generated global positions (N+1, J, 3) per request, frames k1..k2 (the keys exactly)."""
+    results: list[np.ndarray | None] = [None] * len(reqs)
+    by_len: dict[int, list[int]] = {}
+    for i, q in enumerate(reqs):
+        by_len.setdefault(q.length, []).append(i)
+    net.eval()
+    for N, ids in by_len.items():
+        for s in range(0, len(ids), batch_size):
+            chunk = ids[s:s + batch_size]
+            world = request_arrays([reqs[i] for i in chunk], skeleton)
+            arr = canonical(world)
+            pred = net(to_torch(arr, device))["positions"].double().cpu().numpy()  # (B, N, J, 3)
+            o1 = world["facing"][:, 0]
+            r1 = world["root"][:, 0].copy()
+            r1[:, 1] = 0.0
+            pos = rotate_y(pred, np.broadcast_to(o1[:, None], pred.shape[:2])) + r1[:, None, None]
+            for b, i in enumerate(chunk):
+                out = np.concatenate([reqs[i].key1[None], pos[b]], 0)
+                out[-1] = reqs[i].key2  # the keyframe pose appears exactly
+                results[i] = out
+    return results  # type: ignore[return-value]
