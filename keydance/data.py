@@ -55,10 +55,13 @@ def _fingerprint(path: Path) -> str:
     return f"{f.resolve()}|{st.st_size}|{st.st_mtime_ns}|v{FEATURE_VERSION}"
 
 
-def _clip_name(path: Path) -> str:
+def _clip_name(path: Path, taken: set[str]) -> str:
+    """The clip's file (or melody folder) name; a short hash of its path only on a clash, so the
+    seeded split depends on clip names alone, not on where the data folder sits."""
     stem = path.name if path.is_dir() else path.stem
-    digest = hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:6]
-    return f"{stem}-{digest}"
+    if stem not in taken:
+        return stem
+    return f"{stem}-{hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:6]}"
 
 
 def split_clips(names: list[str], test_fraction: float, seed: int) -> dict[str, str]:
@@ -132,11 +135,14 @@ def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: 
         it = tqdm(files, desc="prepare", unit="clip", disable=not progress)
     except ImportError:  # pragma: no cover
         it = files
+    taken: set[str] = set()
     for f in it:
         fp = _fingerprint(f)
-        name = _clip_name(f)
+        name = _clip_name(f, taken)
+        taken.add(name)
         target = cache / "clips" / f"{name}.npz"
-        if fp in old and target.is_file() and (skel_obj is None or old[fp]["skeleton"] == skel_obj.name):
+        if (fp in old and old[fp]["name"] == name and target.is_file()
+                and (skel_obj is None or old[fp]["skeleton"] == skel_obj.name)):
             entry = old[fp]
             reused += 1
         else:
