@@ -1,0 +1,456 @@
+"""Synthesis controls: the root trajectory and the five velocity factors over a whole dance.
+
+Frames are numbered on the *output* timeline: frame 0 is the first keyframe, keyframe i sits at
+``key_frames[i] = sum(lengths[:i])`` and the dance has ``T = sum(lengths) + 1`` frames. Every
+control here is an array over those T frames, world frame, Y up, cm:
+
+- trajectory: (T, 3) root-joint positions (the skeleton's ``root``), cm;
+- factors: (T, 5) velocity factors (cm/frame) in ``PART_NAMES`` order; frame 0 is not a control.
+
+Trajectory specs (``make_trajectory``), a base optionally followed by ``+``-joined height
+profiles, e.g. ``spline+jump:30``:
+
+- ``clip``: the reference clip's own root path between the keyframes (all keyframes from one
+  clip, increasing frames); a segment whose length differs from its frame gap in the clip is
+  resampled in time (its speeds, and the clip's velocity factors, scale by gap / length);
+- ``spline``: a natural cubic spline through the keyframes' roots on x, z (a straight line for
+  two keyframes), height interpolated linearly;
+- ``line``: straight lines between consecutive keyframes' roots at constant speed;
+- ``arc:R``: per segment a circular arc of radius R cm from root to root (R > 0 turns left,
+  R < 0 right; half the distance between the roots must not exceed |R|); two keyframes at the
+  same place give a full circle of radius |R|;
+- a CSV file of ``frame,x,y,z`` rows (a header line is allowed) covering frames 0..T-1, linearly
+  interpolated between the given frames;
+- ``jump:H[:F]``: adds a parabolic height bump of H cm to each segment, spread over its middle F
+  frames (default: the whole segment); ``squat:D[:F]`` lowers the root by up to D cm along a
+  smooth (1 - cos) dip. Alone, they modify the default base (``clip`` if possible, else
+  ``spline``).
+
+Velocity factors: the reference clip's own, or a constant (the training data's median), or a
+CSV curve (``read_velocity_curve``), then times a global ``velocity_scale`` and per-part
+multipliers.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from keydance.errors import KeydanceError
+from keydance.skeleton import PART_NAMES
+
+MIN_LENGTH = 5
+MAX_LENGTH = 400
+#: Keyframe roots and a user trajectory further apart than this (cm) are a contradiction.
+KEY_ROOT_TOLERANCE = 5.0
+
+
+class ControlWarning(UserWarning):
+    """A control outside what the model was trained on, or contradicting the keyframes."""
+
+
+def warn(message: str) -> None:
+    warnings.warn(message, ControlWarning, stacklevel=2)
+
+
+def key_frames_of(lengths, num_keyframes: int) -> np.ndarray:
+    """(K,) output frame of each keyframe; checks the lengths (MIN_LENGTH..MAX_LENGTH each)."""
+    lengths = list(lengths)
+    if num_keyframes < 2:
+        raise KeydanceError(f"need at least 2 keyframes, got {num_keyframes}")
+    if len(lengths) != num_keyframes - 1:
+        raise KeydanceError(f"{num_keyframes} keyframes need {num_keyframes - 1} segment length(s) "
+                            f"(frames between consecutive keyframes), got {len(lengths)}")
+    for i, n in enumerate(lengths):
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n != int(n):
+            raise KeydanceError(f"segment {i + 1} length must be a whole number of frames, got {n!r}")
+        if n < 1:
+            raise KeydanceError(f"segment {i + 1} length is {n} frames; a transition needs at least 1 "
+                                f"frame (this model takes {MIN_LENGTH} to {MAX_LENGTH})")
+        if not MIN_LENGTH <= n <= MAX_LENGTH:
+            raise KeydanceError(f"segment {i + 1} length is {n} frames; lengths must be "
+                                f"{MIN_LENGTH} to {MAX_LENGTH} frames")
+    return np.concatenate([[0], np.cumsum(lengths)]).astype(int)
+
+
+def segment_alpha(key_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per output frame: (T,) segment index and (T,) position a in [0, 1] within it."""
+    T = int(key_frames[-1]) + 1
+    t = np.arange(T)
+    seg = np.clip(np.searchsorted(key_frames, t, side="right") - 1, 0, len(key_frames) - 2)
+    a = (t - key_frames[seg]) / (key_frames[seg + 1] - key_frames[seg])
+    return seg, a
+
+
+# ----------------------------------------------------------------------------- parsing
+
+def parse_part_values(text: str, what: str = "--part-scale") -> dict[str, float]:
+    """``"right_arm=1.5,left_leg=1.5"`` -> {part: value}; unknown parts and bad numbers are errors."""
+    out: dict[str, float] = {}
+    for item in filter(None, (s.strip() for s in str(text).split(","))):
+        if "=" not in item:
+            raise KeydanceError(f"{what} item {item!r} must be PART=VALUE (parts: {', '.join(PART_NAMES)})")
+        name, value = (s.strip() for s in item.split("=", 1))
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise KeydanceError(f"{what}: {value!r} for {name!r} is not a number") from None
+    return check_parts(out, what)
+
+
+def check_parts(values: Mapping[str, float] | None, what: str = "part scale") -> dict[str, float]:
+    values = dict(values or {})
+    for name, v in values.items():
+        if name not in PART_NAMES:
+            raise KeydanceError(f"{what}: unknown body part {name!r}; parts are {', '.join(PART_NAMES)}")
+        if not np.isfinite(v) or v < 0:
+            raise KeydanceError(f"{what}: {name} must be a non-negative number, got {v}")
+    return values
+
+
+def _read_rows(path: Path, what: str) -> tuple[list[str] | None, list[tuple[int, list[float]]]]:
+    """A small CSV of numbers: optional header, then rows; errors name the file and line."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise KeydanceError(f"{what} file not found", path) from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise KeydanceError(f"cannot read {what} file ({err})", path) from None
+    header, rows = None, []
+    for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
+        cells = [c.strip() for c in row]
+        if not cells or all(c == "" for c in cells) or cells[0].startswith("#"):
+            continue
+        try:
+            rows.append((lineno, [float(c) for c in cells]))
+        except ValueError:
+            if header is None and not rows:
+                header = [c.lower() for c in cells]
+                continue
+            raise KeydanceError(f"expected numbers, got {','.join(cells)[:60]!r}", path, lineno) from None
+    if not rows:
+        raise KeydanceError(f"{what} file has no rows of numbers", path)
+    return header, rows
+
+
+def _on_frames(path: Path, rows, columns: int, T: int, first: int, what: str) -> np.ndarray:
+    """Rows of (frame, c1..cn) -> (T, n) linearly interpolated; must cover frames first..T-1."""
+    for lineno, r in rows:
+        if len(r) != columns + 1:
+            raise KeydanceError(f"expected {columns + 1} columns (frame and {columns} values), got {len(r)}",
+                                path, lineno)
+        if not np.isfinite(r).all():
+            raise KeydanceError("values must be finite", path, lineno)
+    arr = np.array([r for _, r in rows])
+    order = np.argsort(arr[:, 0], kind="stable")
+    arr = arr[order]
+    frames = arr[:, 0]
+    if np.any(np.diff(frames) <= 0):
+        dup = frames[1:][np.diff(frames) <= 0][0]
+        raise KeydanceError(f"frame {dup:g} appears more than once", path)
+    if frames[0] > first or frames[-1] < T - 1:
+        raise KeydanceError(f"{what} covers frames {frames[0]:g}..{frames[-1]:g}, but the dance needs frames "
+                            f"{first}..{T - 1} (frame 0 = the first keyframe)", path)
+    t = np.arange(T, dtype=float)
+    return np.stack([np.interp(t, frames, arr[:, 1 + c]) for c in range(columns)], axis=-1)
+
+
+def read_trajectory_csv(path: str | os.PathLike, T: int) -> np.ndarray:
+    """``frame,x,y,z`` rows (cm, world, frame 0 = first keyframe) -> (T, 3)."""
+    path = Path(path)
+    _, rows = _read_rows(path, "trajectory")
+    return _on_frames(path, rows, 3, T, 0, "the trajectory file")
+
+
+def read_velocity_curve(path: str | os.PathLike, T: int, default: np.ndarray) -> np.ndarray:
+    """Velocity factors over time (cm/frame) -> (T, 5).
+
+    Either ``frame`` and five columns in ``PART_NAMES`` order, or a header ``frame,<part>,...``
+    naming any of the parts (the others keep ``default``, (T, 5)). Must cover frames 1..T-1.
+    """
+    path = Path(path)
+    header, rows = _read_rows(path, "velocity curve")
+    if header is None:
+        values = _on_frames(path, rows, 5, T, 1, "the velocity curve")
+        parts = list(PART_NAMES)
+    else:
+        if header[0] != "frame":
+            raise KeydanceError(f"header must start with 'frame', got {header[0]!r}", path, 1)
+        parts = header[1:]
+        for p in parts:
+            if p not in PART_NAMES:
+                raise KeydanceError(f"unknown body part {p!r} in the header; parts are {', '.join(PART_NAMES)}",
+                                    path, 1)
+        if len(set(parts)) != len(parts) or not parts:
+            raise KeydanceError("header must name each part at most once, and at least one", path, 1)
+        values = _on_frames(path, rows, len(parts), T, 1, "the velocity curve")
+    if (values < 0).any():
+        raise KeydanceError("velocity factors are speeds and cannot be negative", path)
+    out = np.array(default, dtype=float, copy=True)
+    for c, p in enumerate(parts):
+        out[:, PART_NAMES.index(p)] = values[:, c]
+    return out
+
+
+# ----------------------------------------------------------------------------- trajectories
+
+def _left(direction_xz: np.ndarray) -> np.ndarray:
+    """(..., 2) x, z direction -> (..., 2) unit vector to its left (Y up; facing +Z, left is +X)."""
+    d = np.stack([direction_xz[..., 1], -direction_xz[..., 0]], -1)
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    return d / np.where(n < 1e-9, 1.0, n)
+
+
+def _parse_number(text: str, spec: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise KeydanceError(f"trajectory {spec!r}: {text!r} is not a number") from None
+    if not np.isfinite(v):
+        raise KeydanceError(f"trajectory {spec!r}: {text!r} is not a finite number")
+    return v
+
+
+def _line(key_roots: np.ndarray, key_frames: np.ndarray) -> np.ndarray:
+    t = np.arange(key_frames[-1] + 1)
+    return np.stack([np.interp(t, key_frames, key_roots[:, c]) for c in range(3)], -1)
+
+
+def _spline(key_roots: np.ndarray, key_frames: np.ndarray) -> np.ndarray:
+    out = _line(key_roots, key_frames)
+    if len(key_frames) >= 3:
+        from scipy.interpolate import CubicSpline
+
+        t = np.arange(key_frames[-1] + 1)
+        cs = CubicSpline(key_frames, key_roots[:, [0, 2]], bc_type="natural")
+        out[:, [0, 2]] = cs(t)
+    return out
+
+
+def _arc(key_roots: np.ndarray, key_frames: np.ndarray, radius: float, key_facing: np.ndarray) -> np.ndarray:
+    if radius == 0:
+        raise KeydanceError("trajectory arc radius must not be 0 (use 'line' for a straight path)")
+    out = _line(key_roots, key_frames)
+    r = abs(radius)
+    for i in range(len(key_frames) - 1):
+        f0, f1 = key_frames[i], key_frames[i + 1]
+        a = np.arange(f1 - f0 + 1) / (f1 - f0)
+        p0, p1 = key_roots[i, [0, 2]], key_roots[i + 1, [0, 2]]
+        chord = p1 - p0
+        c = float(np.linalg.norm(chord))
+        if c < 1.0:
+            # Back to the same place: a full loop, starting in the keyframe's facing direction.
+            fwd = np.array([np.sin(key_facing[i]), np.cos(key_facing[i])])
+            centre = p0 + np.sign(radius) * r * _left(fwd)
+            start = np.arctan2(*(p0 - centre)[::-1])
+            sweep = 2 * np.pi * np.sign(radius) * -1.0
+        else:
+            if r < c / 2 - 1e-9:
+                raise KeydanceError(f"trajectory arc:{radius:g}: keyframes {i + 1} and {i + 2} are {c:.1f} cm apart, "
+                                    f"more than the arc's diameter {2 * r:.1f} cm; use a radius of at least "
+                                    f"{c / 2:.1f} cm")
+            h = np.sqrt(max(r * r - (c / 2) ** 2, 0.0))
+            centre = (p0 + p1) / 2 + np.sign(radius) * h * _left(chord)
+            start = np.arctan2(*(p0 - centre)[::-1])
+            end = np.arctan2(*(p1 - centre)[::-1])
+            # The minor arc, turning the way the sign asks (left turns are clockwise in x-z atan2 terms).
+            sweep = np.angle(np.exp(1j * (end - start)))
+        ang = start + a * sweep
+        out[f0:f1 + 1, 0] = centre[0] + r * np.cos(ang)
+        out[f0:f1 + 1, 2] = centre[1] + r * np.sin(ang)
+    return out
+
+
+def _height_profile(kind: str, amount: float, frames: int | None, key_frames: np.ndarray) -> np.ndarray:
+    """(T,) height change: per segment a bump (jump) or dip (squat) over its middle frames."""
+    T = int(key_frames[-1]) + 1
+    out = np.zeros(T)
+    for i in range(len(key_frames) - 1):
+        f0, f1 = int(key_frames[i]), int(key_frames[i + 1])
+        n = f1 - f0
+        width = n if frames is None else min(int(frames), n)
+        s0 = f0 + (n - width) // 2
+        s = (np.arange(width + 1)) / width
+        if kind == "jump":
+            out[s0:s0 + width + 1] += amount * 4 * s * (1 - s)
+        else:
+            out[s0:s0 + width + 1] -= amount * (1 - np.cos(2 * np.pi * s)) / 2
+    return out
+
+
+def parse_trajectory_spec(spec: str) -> tuple[str | None, list[tuple[str, float, int | None]]]:
+    """``"spline+jump:30"`` -> ("spline", [("jump", 30.0, None)]); the base may be None."""
+    base, mods = None, []
+    parts = [p.strip() for p in str(spec).split("+")]
+    if Path(str(spec)).suffix.lower() == ".csv" or (len(parts) == 1 and os.sep in str(spec)):
+        return str(spec), []
+    for k, p in enumerate(parts):
+        name, _, rest = p.partition(":")
+        name = name.lower()
+        if name in ("jump", "squat"):
+            bits = rest.split(":") if rest else []
+            if not 1 <= len(bits) <= 2:
+                raise KeydanceError(f"trajectory {p!r}: write {name}:CM or {name}:CM:FRAMES")
+            amount = _parse_number(bits[0], p)
+            if amount <= 0:
+                raise KeydanceError(f"trajectory {p!r}: the {'height' if name == 'jump' else 'depth'} "
+                                    f"must be positive (cm)")
+            frames = None
+            if len(bits) == 2:
+                frames = int(_parse_number(bits[1], p))
+                if frames < 2:
+                    raise KeydanceError(f"trajectory {p!r}: the profile needs at least 2 frames")
+            mods.append((name, amount, frames))
+            continue
+        if k != 0:
+            raise KeydanceError(f"trajectory {spec!r}: only jump:H and squat:D may follow '+'")
+        if name in ("clip", "spline", "line"):
+            if rest:
+                raise KeydanceError(f"trajectory {p!r}: {name} takes no value")
+            base = name
+        elif name == "arc":
+            if not rest:
+                raise KeydanceError("trajectory arc needs a radius in cm, e.g. arc:150 (negative turns right)")
+            base = f"arc:{_parse_number(rest, p)}"
+        elif p.lower().endswith(".csv"):
+            base = p
+        else:
+            raise KeydanceError(f"unknown trajectory {p!r}; use clip, spline, line, arc:R, jump:H, squat:D, "
+                                f"a base+jump:H combination or a .csv file of frame,x,y,z")
+    return base, mods
+
+
+def make_trajectory(spec: str | None, key_roots: np.ndarray, key_frames: np.ndarray, key_facing: np.ndarray,
+                    clip_path: np.ndarray | None) -> tuple[np.ndarray, str]:
+    """The target root path (T, 3) cm and the resolved spec.
+
+    key_roots: (K, 3) keyframes' root positions; key_frames: (K,) output frames; key_facing: (K,)
+    radians; clip_path: (T, 3) the reference clip's resampled root path, or None when the
+    keyframes do not come from one clip in increasing order.
+    """
+    base, mods = parse_trajectory_spec(spec or ("clip" if clip_path is not None else "spline"))
+    if base is None:
+        base = "clip" if clip_path is not None else "spline"
+    T = int(key_frames[-1]) + 1
+    if base == "clip":
+        if clip_path is None:
+            raise KeydanceError("trajectory 'clip' needs every keyframe from one clip, in increasing frame "
+                                "order; use spline, line, arc:R or a CSV file")
+        path = np.array(clip_path, dtype=float, copy=True)
+    elif base == "spline":
+        path = _spline(key_roots, key_frames)
+    elif base == "line":
+        path = _line(key_roots, key_frames)
+    elif base.startswith("arc:"):
+        path = _arc(key_roots, key_frames, float(base[4:]), key_facing)
+    else:
+        path = read_trajectory_csv(base, T)
+        far = np.linalg.norm(path[key_frames] - key_roots, axis=-1)
+        for i in np.nonzero(far > KEY_ROOT_TOLERANCE)[0]:
+            x, y, z = key_roots[i]
+            warn(f"trajectory file passes {far[i]:.1f} cm from keyframe {i + 1}'s root ({x:.1f}, {y:.1f}, {z:.1f}) "
+                 f"at frame {key_frames[i]}; the keyframe wins there, so the path jumps (the file is in world cm)")
+    for kind, amount, frames in mods:
+        path[:, 1] += _height_profile(kind, amount, frames, key_frames)
+    resolved = "+".join([base] + [f"{k}:{a:g}" + (f":{f}" if f else "") for k, a, f in mods])
+    return path, resolved
+
+
+# ----------------------------------------------------------------------------- factors and checks
+
+def scale_factors(base: np.ndarray, velocity_scale: float = 1.0,
+                  part_scale: Mapping[str, float] | None = None) -> np.ndarray:
+    """(T, 5) factors times a global and per-part multipliers."""
+    if not np.isfinite(velocity_scale) or velocity_scale < 0:
+        raise KeydanceError(f"velocity scale must be a non-negative number, got {velocity_scale}")
+    scale = np.full(5, float(velocity_scale))
+    for name, s in check_parts(part_scale, "part scale").items():
+        scale[PART_NAMES.index(name)] *= s
+    return base * scale
+
+
+#: Speeds and factors are checked as means over this many frames (the controllers' window), so
+#: that a clip's own single-frame peaks (1% of training frames are above the 99th percentile)
+#: do not warn.
+CHECK_WINDOW = 7
+
+
+def _window_mean(x: np.ndarray, n: int = CHECK_WINDOW) -> np.ndarray:
+    """(T, D) -> (T - n + 1, D) moving mean (the whole mean when T < n)."""
+    if len(x) < n:
+        return x.mean(axis=0, keepdims=True)
+    c = np.cumsum(np.concatenate([np.zeros((1,) + x.shape[1:]), x]), axis=0)
+    return (c[n:] - c[:-n]) / n
+
+
+def check_ranges(trajectory: np.ndarray, factors: np.ndarray, stats: Mapping) -> list[str]:
+    """Warnings (also issued as ``ControlWarning``) for controls outside the training data's range.
+
+    trajectory: (T, 3) cm; factors: (T, 5) cm/frame (frame 0 is not a control); stats: the
+    checkpoint's ``data_stats``. Root speed (horizontal) and factors are compared as
+    ``CHECK_WINDOW``-frame means against the training data's 99th percentiles, the root height
+    frame by frame against the training range.
+    """
+    msgs = []
+    if len(trajectory) >= 2 and "root_speed_p99" in stats:
+        speed = _window_mean(np.linalg.norm(np.diff(trajectory[:, [0, 2]], axis=0), axis=-1)[:, None])[:, 0]
+        lim = float(stats["root_speed_p99"])
+        if speed.max() > lim:
+            t = int(speed.argmax()) + 1 + min(CHECK_WINDOW, len(trajectory) - 1) // 2
+            msgs.append(f"root speed reaches {speed.max():.2f} cm/frame around frame {t}, {speed.max() - lim:.2f} "
+                        f"above the training data's 99th percentile {lim:.2f} cm/frame")
+    if "root_height_range" in stats:
+        lo, hi = (float(v) for v in stats["root_height_range"])
+        y = trajectory[:, 1]
+        if y.max() > hi:
+            msgs.append(f"root height reaches {y.max():.1f} cm at frame {int(y.argmax())}, {y.max() - hi:.1f} cm above "
+                        f"the training range {lo:.1f}..{hi:.1f} cm")
+        if y.min() < lo:
+            msgs.append(f"root height drops to {y.min():.1f} cm at frame {int(y.argmin())}, {lo - y.min():.1f} cm "
+                        f"below the training range {lo:.1f}..{hi:.1f} cm")
+    if "velocity_factor_p99" in stats and len(factors) >= 2:
+        p99 = np.asarray(stats["velocity_factor_p99"], float)
+        top = _window_mean(factors[1:]).max(axis=0)
+        for i, part in enumerate(PART_NAMES):
+            if top[i] > p99[i]:
+                msgs.append(f"velocity factor of {part} reaches {top[i]:.2f} cm/frame, {top[i] - p99[i]:.2f} "
+                            f"({100 * (top[i] / p99[i] - 1):.0f}%) above the training data's 99th percentile "
+                            f"{p99[i]:.2f}")
+    for m in msgs:
+        warn(m)
+    return msgs
+
+
+# ----------------------------------------------------------------------------- variants
+
+#: How far ``perturb`` moves the controls of each extra candidate.
+VARIANT_LATERAL_CM = 20.0
+VARIANT_FACTOR_FRACTION = 0.25
+
+
+def perturb(trajectory: np.ndarray, factors: np.ndarray, key_frames: np.ndarray, key_facing: np.ndarray,
+            rng: np.random.Generator, lateral_cm: float = VARIANT_LATERAL_CM,
+            factor_fraction: float = VARIANT_FACTOR_FRACTION) -> tuple[np.ndarray, np.ndarray]:
+    """One candidate's controls: per segment, the path bent sideways by a smooth sin-shaped
+    offset of up to ``lateral_cm`` (zero at the keyframes), and each part's factors times
+    1 + U(-factor_fraction, factor_fraction)."""
+    traj = np.array(trajectory, dtype=float, copy=True)
+    fac = np.array(factors, dtype=float, copy=True)
+    for i in range(len(key_frames) - 1):
+        f0, f1 = int(key_frames[i]), int(key_frames[i + 1])
+        a = np.arange(f1 - f0 + 1) / (f1 - f0)
+        chord = traj[f1, [0, 2]] - traj[f0, [0, 2]]
+        if np.linalg.norm(chord) < 1.0:
+            chord = np.array([np.sin(key_facing[i]), np.cos(key_facing[i])])
+        side = _left(chord)
+        off = rng.uniform(-lateral_cm, lateral_cm) * np.sin(np.pi * a)
+        traj[f0:f1 + 1, 0] += off * side[0]
+        traj[f0:f1 + 1, 2] += off * side[1]
+        fac[f0 + 1:f1 + 1] *= 1 + rng.uniform(-factor_fraction, factor_fraction, size=5)
+    return traj, fac
+
