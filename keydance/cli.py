@@ -113,7 +113,7 @@ _EXTRA: list = []  # heavier commands register themselves here (see keydance/com
 
 
 def main(argv: list[str] | None = None) -> int:
-    from keydance import commands, commands_synth  # noqa: F401  (register train, synthesize, ...; no torch)
+    from keydance import commands, commands_eval, commands_synth  # noqa: F401  (register; no torch)
 
     parser = build_parser()
     args = parser.parse_args(argv)

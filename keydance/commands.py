@@ -23,7 +23,7 @@ def _train(args) -> None:
 
 
 def _plot_training(args) -> None:
-    from keydance.render import plot_training
+    from keydance.training_plot import plot_training
 
     out = plot_training(args.run, args.output)
     print(out)

@@ -90,3 +90,33 @@ def generate(net, reqs: list[Request], skeleton: Skeleton, batch_size: int = 256
                 out[-1] = reqs[i].key2  # the keyframe pose appears exactly
                 results[i] = out
     return results  # type: ignore[return-value]
+
+
+def requests_from_motion(positions: np.ndarray, feats, k1s, N: int) -> list[Request]:
+    """Requests for transitions k1..k1+N of one clip, its own trajectory and factors as controls.
+
+    positions: (T, J, 3) global cm in skeleton order; feats: its Features.
+    """
+    return [Request(positions[k], positions[k + N], feats.root_position[k:k + N + 1].astype(np.float64),
+                    feats.velocity_factors[k:k + N + 1].astype(np.float64),
+                    positions[k - 1] if k > 0 else None) for k in map(int, k1s)]
+
+
+def model_predict_fn(net, skeleton: Skeleton, batch_size: int = 256):
+    """A ``keydance.evaluate.PredictFn`` for a trained network."""
+    from keydance.features import motion_features
+
+    cache: dict[int, tuple] = {}
+
+    def predict(motion, requests) -> np.ndarray:
+        key = id(motion)
+        if key not in cache:
+            cache.clear()
+            cache[key] = (motion.select(skeleton.joints), motion_features(motion, skeleton))
+        pos, feats = cache[key]
+        reqs = []
+        for k1, N in requests:
+            reqs += requests_from_motion(pos, feats, [k1], int(N))
+        return np.stack(generate(net, reqs, skeleton, batch_size=batch_size))
+
+    return predict
