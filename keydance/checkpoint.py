@@ -7,6 +7,8 @@ from __future__ import annotations
 import io
 import os
 import pickle
+import re
+import warnings
 from pathlib import Path
 
 from keydance.errors import KeydanceError, atomic_write
@@ -31,16 +33,29 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     if not path.is_file():
         raise KeydanceError("checkpoint not found", path)
     try:
-        ck = torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():
+            # e.g. "Detected pickle protocol 4": not the user's concern, and a second stderr line
+            warnings.simplefilter("ignore", UserWarning)
+            ck = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else "unsafe content"
-        raise KeydanceError(f"refused: the checkpoint holds something other than weights and plain data "
-                            f"(it may carry code; it was not run): {first[:160]}", path) from None
-    except (RuntimeError, EOFError, ValueError, OSError) as err:
-        msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise KeydanceError(f"not a readable checkpoint ({msg[:160]})", path) from None
+        # torch's own text advises weights_only=False; say instead what was refused.
+        found = re.search(r"GLOBAL\s+([\w.]+)", str(err))
+        if found:
+            raise KeydanceError(f"refused: the checkpoint asks to import {found.group(1)}, not only weights "
+                                "and plain data (it may carry code; nothing was run)", path) from None
+        raise KeydanceError("not a readable checkpoint (damaged, or not a PyTorch file; nothing was run)",
+                            path) from None
+    except Exception as err:  # noqa: BLE001  (untrusted bytes: torch.load fails in many ways)
+        msg = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        msg = re.sub(r"\x1b\[[0-9;]*m", "", msg).split(". ")[0][:160]
+        raise KeydanceError(f"not a readable checkpoint ({type(err).__name__}{': ' + msg if msg else ''})",
+                            path) from None
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
         raise KeydanceError("not a keydance checkpoint (no model weights or config)", path)
+    weights = ck["model"]
+    if (not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values())
+            or not isinstance(ck["config"], dict) or not isinstance(ck.get("skeleton", {}), dict)):
+        raise KeydanceError("not a keydance checkpoint (model, config or skeleton of the wrong kind)", path)
     if ck.get("feature_version") != FEATURE_VERSION:
         raise KeydanceError(f"checkpoint has feature version {ck.get('feature_version')}, this keydance "
                             f"reads {FEATURE_VERSION}", path)
@@ -65,7 +80,7 @@ def checkpoint_info(path: str | os.PathLike) -> dict:
     params = sum(v.numel() for k, v in ck["model"].items()
                  if not any(k.endswith(s) for s in ("_mean", "_std", "part_weights", "bone_index", "contact_index")))
     return dict(file=str(path), step=ck.get("step"), epoch=ck.get("epoch"), preset=ck["config"].get("preset"),
-                ablation=ck["config"].get("ablation"), skeleton=ck["skeleton"].get("name"),
+                ablation=ck["config"].get("ablation"), skeleton=ck.get("skeleton", {}).get("name"),
                 parameters=int(params), feature_version=ck.get("feature_version"),
                 curriculum=ck.get("curriculum"), best_val=ck.get("best_val"),
                 wall_time_s=ck.get("wall_time_s"), machine=ck.get("machine"))

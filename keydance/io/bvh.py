@@ -119,7 +119,7 @@ def load(path: str | os.PathLike) -> Motion:
         elif key == "CHANNELS":
             if not stack or stack[-1] < 0:
                 raise KeydanceError("CHANNELS outside a joint", path, lineno)
-            if len(toks) < 2 or not toks[1].isdigit():
+            if len(toks) < 2 or not toks[1].isdecimal():  # isdigit() admits '²', which int() refuses
                 raise KeydanceError("CHANNELS needs a count", path, lineno)
             count = int(toks[1])
             names = toks[2:]
@@ -166,6 +166,9 @@ def load(path: str | os.PathLike) -> Motion:
     dt = _float(value, path, lineno, "the frame time")
     if dt <= 0:
         raise KeydanceError(f"frame time must be positive, found {value}", path, lineno)
+    if not np.isfinite(1.0 / dt):
+        raise KeydanceError(f"frame time {value} is too small (the frame rate would be infinite)",
+                            path, lineno)
 
     num_channels = sum(len(c) for c in channels)
     first_row = i
@@ -191,7 +194,8 @@ def load(path: str | os.PathLike) -> Motion:
                     float(tok)
                 except ValueError:
                     raise KeydanceError(f"expected a number, found {tok!r}", path, first_row + k + 1) from None
-        raise
+        raise KeydanceError("the MOTION section holds a value that is not a number", path,
+                            first_row + 1) from None
     if not np.isfinite(data).all():
         k = int(np.where(~np.isfinite(data).all(axis=1))[0][0])
         raise KeydanceError("a value is NaN or infinite", path, first_row + k + 1)
@@ -216,11 +220,19 @@ def load(path: str | os.PathLike) -> Motion:
             col += 1
         rotations[:, j] = euler_to_quat_xyzw(data[:, rot_cols], order)
         orders.append(order if len(order) == 3 else "ZXY")
-    return Motion(
+    motion = Motion(
         joints=joints, parents=np.array(parents), fps=1.0 / dt, rotations=rotations,
         translations=translations, offsets=offsets_a, channel_orders=orders,
         has_position_channels=has_pos, end_sites=end_sites, source=str(path),
     )
+    # Finite values can still overflow when offsets and positions add up along the chain.
+    with np.errstate(over="ignore", invalid="ignore"):  # no RuntimeWarning on stderr
+        positions = motion.positions
+    if not np.isfinite(positions).all():
+        k = int(np.where(~np.isfinite(positions).all(axis=(1, 2)))[0][0])
+        raise KeydanceError("joint positions overflow (offsets or position values too large)", path,
+                            first_row + k + 1)
+    return motion
 
 
 def save(motion: Motion, path: str | os.PathLike, precision: int = 6) -> None:

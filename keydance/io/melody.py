@@ -41,6 +41,8 @@ def load(path: str | os.PathLike, skeleton: Skeleton | None = None) -> Motion:
         raise KeydanceError("not UTF-8 text, expected melody JSON", path) from None
     except json.JSONDecodeError as err:
         raise KeydanceError(f"not valid JSON ({err.msg})", path, err.lineno) from None
+    except RecursionError:
+        raise KeydanceError("not usable JSON (nested too deeply)", path) from None
     if not isinstance(data, dict):
         raise KeydanceError("expected a JSON object with 'length', 'center' and 'skeletons'", path)
     for key in ("center", "skeletons"):
@@ -49,9 +51,11 @@ def load(path: str | os.PathLike, skeleton: Skeleton | None = None) -> Motion:
     try:
         center = np.array(data["center"], dtype=np.float64)
         points = np.array(data["skeletons"], dtype=np.float64)
-    except (ValueError, TypeError):
+    except (ValueError, TypeError, RecursionError):
         raise KeydanceError("'center' and 'skeletons' must be arrays of numbers with regular shapes "
                             "(ragged or non-numeric entries found)", path) from None
+    except OverflowError:  # an integer literal beyond the float range
+        raise KeydanceError("'center' or 'skeletons' holds a number too large for a float", path) from None
     if center.ndim != 2 or center.shape[1] != 3:
         raise KeydanceError(f"'center' must be (frames, 3), found shape {center.shape}", path)
     if points.ndim != 3 or points.shape[2] != 3:
@@ -67,6 +71,9 @@ def load(path: str | os.PathLike, skeleton: Skeleton | None = None) -> Motion:
         raise KeydanceError(f"expected at least {max(src) + 1} points per frame, found {points.shape[1]}", path)
     if not (np.isfinite(center).all() and np.isfinite(points).all()):
         raise KeydanceError("contains NaN or infinite values", path)
-    positions = center[:, None, :] + points[:, list(src), :]
+    with np.errstate(over="ignore", invalid="ignore"):  # no RuntimeWarning on stderr; checked below
+        positions = center[:, None, :] + points[:, list(src), :]
+    if not np.isfinite(positions).all():
+        raise KeydanceError("positions overflow (values too large)", path)
     return Motion.from_positions(positions, skeleton.joints, skeleton.parents, FPS,
                                  skeleton=skeleton, source=str(path))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -39,36 +40,56 @@ def load(path: str | os.PathLike) -> Motion:
     path = Path(path)
     if path.is_dir():
         raise KeydanceError("is a folder, expected an .npz file", path)
+    if not path.exists():
+        raise KeydanceError("file not found", path)
     try:
-        data = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise KeydanceError("file not found", path) from None
-    except (ValueError, OSError, zipfile.BadZipFile) as err:
-        raise KeydanceError(f"not a readable .npz file ({err})", path) from None
-    with data:
-        for key in ("positions", "joints", "parents", "fps"):
-            if key not in data:
-                raise KeydanceError(f"missing array {key!r} (not a keydance motion file?)", path)
-        try:
-            positions = np.asarray(data["positions"], np.float64)
-            joints = [str(j) for j in data["joints"]]
-            parents = np.asarray(data["parents"], int)
-            fps = float(data["fps"])
-        except (ValueError, TypeError) as err:
-            raise KeydanceError(f"bad array contents ({err})", path) from None
-        if positions.ndim != 3 or positions.shape[1:] != (len(joints), 3) or parents.shape != (len(joints),):
-            raise KeydanceError(f"positions {positions.shape}, joints {len(joints)} and parents "
-                                f"{parents.shape} do not agree", path)
-        if not np.isfinite(positions).all() or not fps > 0:
-            raise KeydanceError("positions must be finite and fps positive", path)
-        if "rotations" in data:
-            return Motion(
-                joints=joints, parents=parents, fps=fps,
-                rotations=np.asarray(data["rotations"], np.float64),
-                translations=np.asarray(data["translations"], np.float64),
-                offsets=np.asarray(data["offsets"], np.float64),
-                channel_orders=[str(c) for c in data["channel_orders"]],
-                has_position_channels=np.asarray(data["has_position_channels"]) if "has_position_channels" in data else None,
-                source=str(path), _positions=positions,
-            )
+        with np.load(path, allow_pickle=False) as data:
+            return _read(data, path)
+    except KeydanceError:
+        raise
+    except (OSError, EOFError, ValueError, TypeError, KeyError, IndexError, OverflowError, UnicodeDecodeError,
+            NotImplementedError, zipfile.BadZipFile, zlib.error) as err:
+        # A damaged zip or member fails lazily, on the first read of the array, with any of these.
+        msg = str(err).strip().splitlines()[0][:120] if str(err).strip() else type(err).__name__
+        raise KeydanceError(f"not a readable .npz file ({msg})", path) from None
+
+
+def _read(data, path: Path) -> Motion:
+    for key in ("positions", "joints", "parents", "fps"):
+        if key not in data:
+            raise KeydanceError(f"missing array {key!r} (not a keydance motion file?)", path)
+    positions = np.asarray(data["positions"], np.float64)
+    joints = [str(j) for j in data["joints"]]
+    parents = np.asarray(data["parents"], int)
+    fps = float(data["fps"])
+    J = len(joints)
+    if positions.ndim != 3 or positions.shape[1:] != (J, 3) or parents.shape != (J,):
+        raise KeydanceError(f"positions {positions.shape}, joints {J} and parents "
+                            f"{parents.shape} do not agree", path)
+    if len(positions) < 1:
+        raise KeydanceError("has no frames", path)
+    if not np.isfinite(positions).all() or not (np.isfinite(fps) and fps > 0):
+        raise KeydanceError("positions must be finite and fps positive and finite", path)
+    if J == 0 or not ((parents >= -1) & (parents < np.arange(J))).all():
+        raise KeydanceError("'parents' must name each joint's parent before the joint (-1 for the root)",
+                            path)
+    if "rotations" not in data:
         return Motion.from_positions(positions, joints, parents, fps, source=str(path))
+    T = len(positions)
+    rotations = np.asarray(data["rotations"], np.float64)
+    translations = np.asarray(data["translations"], np.float64)
+    offsets = np.asarray(data["offsets"], np.float64)
+    orders = [str(c) for c in data["channel_orders"]]
+    has_pos = np.asarray(data["has_position_channels"], bool) if "has_position_channels" in data else None
+    if (rotations.shape != (T, J, 4) or translations.shape != (T, J, 3) or offsets.shape != (J, 3)
+            or len(orders) != J or (has_pos is not None and has_pos.shape != (J,))):
+        raise KeydanceError("rotation arrays do not agree with positions and joints in shape", path)
+    if not (np.isfinite(rotations).all() and np.isfinite(translations).all() and np.isfinite(offsets).all()):
+        raise KeydanceError("rotation arrays must be finite", path)
+    if any(sorted(o) != ["X", "Y", "Z"] for o in orders):
+        raise KeydanceError("'channel_orders' must be orders of the axes X, Y, Z", path)
+    return Motion(
+        joints=joints, parents=parents, fps=fps, rotations=rotations, translations=translations,
+        offsets=offsets, channel_orders=orders, has_position_channels=has_pos, source=str(path),
+        _positions=positions,
+    )
