@@ -1,0 +1,565 @@
+"""Harvey et al. 2020, "Robust Motion In-betweening" (RMI), retrained on keydance's features: the
+learned baseline of SPEC section 7 (the "Harvey et al." row of Pan et al.'s Table 1).
+
+The architecture is the paper's (its section 3), on our position features instead of joint
+quaternions. Everything is in the transition's canonical frame (``keydance.windows``); per step
+t -> t+1 (i = t - k1, tta = k2 - t frames to the target):
+
+  state encoder  (FC 512, FC 256)  <- p^b_t (root-relative positions, facing frame), root velocity,
+                                      (cos, sin) facing, contacts c_t
+  offset encoder (FC 512, FC 256)  <- keyframe k2 minus the current state: p^b, root position,
+                                      (cos, sin) facing
+  target encoder (FC 512, FC 256)  <- keyframe k2: p^b, (cos, sin) facing
+  z_tta (sinusoidal, tta clamped at tta_max = 30)          added to all three embeddings
+  z_target ~ N(0, sigma_target^2 = 0.5^2), once per sequence,
+      times lambda_target(tta)                             added to [offset, target] embeddings
+  LSTM (one layer, 1024)           <- [state, offset, target] embeddings
+  decoder (FC 512, FC 256, out)    -> offsets from the current frame: p^b, root velocity, facing;
+                                      contact logits
+
+lambda_target follows the paper's schedule: 0 within T_zero = 5 frames of the target, 1 from
+T_max = 30 frames away, linear in between; the noise is off in eval mode.
+
+Choices and simplifications against the paper, all deliberate:
+
+- No adversarial critics (the paper's short/long sliding-window discriminators and LSGAN loss):
+  only the reconstruction losses are trained. Pan et al. do not say which variant their Harvey
+  row is; the critics mostly buy realism, not the position error SPEC 7 scores, and leaving them
+  out keeps the step cost comparable with the main model's.
+- Positions only: our data have no joint rotations, so the quaternion loss L_quat and the
+  forward-kinematics step do not apply. The losses are L1 on global positions (via the same
+  ``to_global`` as ``KeydanceNet``), L1 on the root position and L1 on contacts, weights 1.
+- Keyframe k1 (with its velocity from frame k1-1) is the only past context; the paper warms the
+  LSTM up on 10 seed frames, which our two-keyframe task does not have.
+- No trajectory control: RMI predicts its own root (as in Pan et al.'s comparison, where only
+  methods that take a trajectory get one). The network reads only frames 0 and N of the batch
+  (and frames 1..N-1 when scheduled sampling is switched on), never the control trajectory or
+  velocity factors.
+- The activation is the paper's PLU (piecewise linear unit); ``activation = "prelu"`` swaps in
+  PReLU. The optimiser is the paper's AMSGrad (lr 1e-3, betas 0.5 / 0.9).
+- Training reuses the main model's curriculum, batch size, epoch length and step semantics
+  (``--max-steps``) so budgets can be matched; RMI is trained on its own outputs throughout
+  (no scheduled sampling) unless ``optim.scheduled_sampling`` is set, which then follows the
+  main model's beta schedule. Single process (no DDP).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from keydance.errors import KeydanceError
+from keydance.model.config import TrainConfig, _apply
+from keydance.model.config import preset as _main_preset
+from keydance.model.network import rotate_y
+from keydance.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+KIND = "rmi"
+STAT_KEYS = ("local_mean", "local_std", "dlocal_std", "root_std", "droot_std", "dfacing_std")
+
+
+# ----- configuration -----
+
+@dataclass
+class RMIModelConfig:
+    enc_hidden: tuple[int, int] = (512, 256)  # each encoder: FC 512, FC 256
+    lstm_hidden: int = 1024
+    dec_hidden: tuple[int, int] = (512, 256)  # decoder: FC 512, FC 256, output
+    activation: str = "plu"  # the paper's PLU, or "prelu"
+    tta_max: int = 30  # z_tta is constant from this many frames to the target on
+    tta_basis: float = 10000.0
+    noise_sigma: float = 0.5  # sigma_target
+    noise_t_zero: int = 5  # no target noise within this many frames of the target
+    noise_t_max: int = 30  # full target noise from this many frames on
+
+
+@dataclass
+class RMILossConfig:
+    w_pos: float = 1.0
+    w_root: float = 1.0
+    w_contacts: float = 1.0
+    length_unit_cm: float = 10.0  # positions and root are measured in this unit
+
+
+@dataclass
+class RMIOptimConfig:
+    amsgrad: bool = True
+    betas: tuple[float, float] = (0.5, 0.9)
+    scheduled_sampling: bool = False  # True: the main model's beta schedule (Curriculum.beta)
+
+
+@dataclass
+class RMIConfig:
+    kind: str = KIND
+    preset: str = "paper"
+    model: RMIModelConfig = field(default_factory=RMIModelConfig)
+    loss: RMILossConfig = field(default_factory=RMILossConfig)
+    optim: RMIOptimConfig = field(default_factory=RMIOptimConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RMIConfig":
+        if d.get("kind", KIND) != KIND:
+            raise KeydanceError(f"not an RMI config (kind {d.get('kind')!r})")
+        cfg = cls()
+        _apply(cfg, d, "config")
+        return cfg
+
+
+PRESET_NOTES = {
+    "paper": "the paper's sizes (encoders 512/256, LSTM 1024, decoder 512/256); the main paper preset's "
+             "curriculum and batches, RMI's AMSGrad at lr 1e-3",
+    "cpu": "encoders and decoder 256/128, LSTM 256; the main cpu preset's curriculum and batches (lr 1e-3)",
+}
+
+
+def rmi_preset(name: str) -> RMIConfig:
+    """The RMI config of a preset; training settings are the main preset's, for matched budgets."""
+    train = _main_preset(name).train  # raises on an unknown name
+    if name == "paper":
+        train.lr = 1e-3  # the paper's AMSGrad learning rate
+        return RMIConfig(preset="paper", train=train)
+    m = RMIModelConfig(enc_hidden=(256, 128), lstm_hidden=256, dec_hidden=(256, 128))
+    return RMIConfig(preset=name, model=m, train=train)
+
+
+def build_rmi_config(preset_name: str = "cpu", config_file: str | None = None,
+                     seed: int | None = None) -> RMIConfig:
+    """A preset with a TOML / JSON file of overrides applied (unknown keys rejected)."""
+    cfg = rmi_preset(preset_name)
+    if config_file:
+        path = Path(config_file)
+        try:
+            text = path.read_text()
+        except (FileNotFoundError, IsADirectoryError):
+            raise KeydanceError("config file not found", path) from None
+        if path.suffix == ".toml":
+            import tomllib
+
+            try:
+                data = tomllib.loads(text)
+            except tomllib.TOMLDecodeError as err:
+                raise KeydanceError(f"not valid TOML ({err})", path) from None
+        else:
+            try:
+                data = json.loads(text)
+            except ValueError as err:
+                raise KeydanceError(f"not valid JSON ({err})", path) from None
+        if not isinstance(data, dict):
+            raise KeydanceError("config file must hold a table of overrides", path)
+        if data.get("kind", KIND) != KIND:
+            raise KeydanceError("config kind must be 'rmi'", path)
+        _apply(cfg, data, "config")
+    if seed is not None:
+        cfg.train.seed = seed
+    return cfg
+
+
+# ----- the network -----
+
+class PLU(nn.Module):
+    """Piecewise linear unit (Nicolae 2018): slope 1 on [-c, c], slope alpha outside."""
+
+    def __init__(self, alpha: float = 0.1, c: float = 1.0):
+        super().__init__()
+        self.alpha, self.c = alpha, c
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a, c = self.alpha, self.c
+        return torch.maximum(a * (x + c) - c, torch.minimum(a * (x - c) + c, x))
+
+
+def _mlp(sizes: list[int], activation: str) -> nn.Sequential:
+    """FC layers, each followed by the activation."""
+    if activation not in ("plu", "prelu"):
+        raise KeydanceError(f"unknown activation {activation!r}; choose plu or prelu")
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(a, b), PLU() if activation == "plu" else nn.PReLU()]
+    return nn.Sequential(*layers)
+
+
+class RMINet(nn.Module):
+    """RMI on canonical-frame batches; same forward contract as ``KeydanceNet``."""
+
+    def __init__(self, cfg: RMIModelConfig, skeleton: Skeleton):
+        super().__init__()
+        self.cfg = cfg
+        J = skeleton.num_joints
+        self.J = J
+        self.root_index = skeleton.root_index
+        for key, shape in self._stat_shapes().items():
+            self.register_buffer(key, torch.ones(shape) if key.endswith("std") else torch.zeros(shape))
+        e1, e2 = cfg.enc_hidden
+        if e2 % 2:
+            raise KeydanceError(f"model.enc_hidden[1] must be even (time-to-arrival embedding), got {e2}")
+        d1, d2 = cfg.dec_hidden
+        H = cfg.lstm_hidden
+        self.pose_dim = (J - 1) * 3
+        P = self.pose_dim
+        self.state_encoder = _mlp([P + 3 + 2 + 4, e1, e2], cfg.activation)
+        self.offset_encoder = _mlp([P + 3 + 2, e1, e2], cfg.activation)
+        self.target_encoder = _mlp([P + 2, e1, e2], cfg.activation)
+        # 1 / basis^(2i / d) for the (sin, cos) pairs of z_tta.
+        inv_freq = cfg.tta_basis ** (-torch.arange(0, e2, 2, dtype=torch.float32) / e2)
+        self.register_buffer("tta_inv_freq", inv_freq, persistent=False)
+        self.lstm = nn.LSTMCell(3 * e2, H)
+        self.out_dim = P + 3 + 1 + 4  # p^b offset, root velocity, facing offset, contact logits
+        self.decoder = nn.Sequential(_mlp([H, d1, d2], cfg.activation), nn.Linear(d2, self.out_dim))
+
+    def _stat_shapes(self) -> dict[str, tuple]:
+        J = self.J
+        return dict(local_mean=(J - 1, 3), local_std=(J - 1, 3), dlocal_std=(J - 1, 3), root_std=(3,),
+                    droot_std=(3,), dfacing_std=(1,))
+
+    def set_stats(self, stats: dict) -> None:
+        for key in STAT_KEYS:
+            buf = getattr(self, key)
+            buf.copy_(torch.as_tensor(np.asarray(stats[key]), dtype=torch.float32).reshape(buf.shape))
+
+    def to_global(self, local: torch.Tensor, root: torch.Tensor, facing: torch.Tensor) -> torch.Tensor:
+        """(..., J-1, 3), (..., 3), (...,) -> (..., J, 3); the convention of ``KeydanceNet.to_global``."""
+        world = rotate_y(local, facing) + root[..., None, :]
+        r = self.root_index
+        return torch.cat([world[..., :r, :], root[..., None, :], world[..., r:, :]], -2)
+
+    # ----- the two additive modifiers -----
+    def tta_embedding(self, tta: torch.Tensor) -> torch.Tensor:
+        """(K,) frames to the target -> (K, e2) sinusoidal z_tta, tta clamped at ``tta_max``."""
+        t = tta.float().clamp(max=self.cfg.tta_max)[:, None] * self.tta_inv_freq  # (K, e2/2)
+        return torch.stack([torch.sin(t), torch.cos(t)], -1).flatten(-2)  # sin, cos interleaved
+
+    def noise_scale(self, tta: torch.Tensor) -> torch.Tensor:
+        """(K,) -> (K,) lambda_target: 0 within T_zero of the target, 1 from T_max on, linear between."""
+        c = self.cfg
+        return ((tta.float() - c.noise_t_zero) / max(c.noise_t_max - c.noise_t_zero, 1e-6)).clamp(0.0, 1.0)
+
+    def target_noise(self, batch: int, tta: torch.Tensor,
+                     generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, K, 2 e2) scheduled noise for the [offset, target] embeddings; zero in eval mode."""
+        e2 = self.cfg.enc_hidden[1]
+        dev = self.tta_inv_freq.device
+        if not self.training or self.cfg.noise_sigma == 0.0:
+            return torch.zeros(batch, len(tta), 2 * e2, device=dev)
+        # z_target is drawn once per sequence and kept over its frames
+        z = torch.randn(batch, 2 * e2, device=dev, generator=generator) * self.cfg.noise_sigma
+        return self.noise_scale(tta.to(dev))[None, :, None] * z[:, None, :]
+
+    # ----- the rollout -----
+    def forward(self, batch: dict[str, torch.Tensor], beta: float = 0.0,
+                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Generate frames k1+1..k2 of a batch of transitions.
+
+        batch (canonical frame; index 0 is keyframe k1, index N is keyframe k2): local (B, N+1, J-1, 3)
+          cm, root (B, N+1, 3) cm, facing (B, N+1) rad, contacts (B, N+1, 4), vel (B, N+1, J, 3)
+          cm/frame. Read: frames 0 and N, vel at frame 0 (the keyframe's root velocity), and frames
+          1..N-1 only for scheduled sampling (beta > 0).
+        Returns (B, N, ...) for frames 1..N: local, root, facing, contacts, contact_logits, root_vel,
+        positions (global, canonical frame).
+        """
+        local, root, facing = batch["local"], batch["root"], batch["facing"]
+        contacts, vel = batch["contacts"], batch["vel"]
+        B, N1 = root.shape[:2]
+        N = N1 - 1
+        dev = root.device
+        P, r = self.pose_dim, self.root_index
+
+        def norm_pose(p):
+            return ((p - self.local_mean) / self.local_std).flatten(-2)
+
+        def cos_sin(f):
+            return torch.stack([torch.cos(f), torch.sin(f)], -1)
+
+        tgt_local, tgt_root, tgt_cs = local[:, N], root[:, N], cos_sin(facing[:, N])
+        tta = (N - torch.arange(N, device=dev)).float()  # (N,) frames from the current frame to k2
+        z_tta = self.tta_embedding(tta)  # (N, e2)
+        z_target = self.target_noise(B, tta, generator)  # (B, N, 2 e2)
+        h_target = self.target_encoder(torch.cat([norm_pose(tgt_local), tgt_cs], -1))  # (B, e2)
+
+        H = self.cfg.lstm_hidden
+        h = c = root.new_zeros(B, H)
+        cur = dict(local=local[:, 0], root=root[:, 0], facing=facing[:, 0], contacts=contacts[:, 0],
+                   root_vel=vel[:, 0, r])
+        outs = {k: [] for k in ("local", "root", "facing", "contacts", "contact_logits", "root_vel")}
+        for i in range(N):
+            cs = cos_sin(cur["facing"])
+            h_state = self.state_encoder(torch.cat([norm_pose(cur["local"]), cur["root_vel"] / self.droot_std,
+                                                    cs, cur["contacts"]], -1))
+            offset = [((tgt_local - cur["local"]) / self.local_std).flatten(-2),
+                      (tgt_root - cur["root"]) / self.root_std, tgt_cs - cs]
+            h_offset = self.offset_encoder(torch.cat(offset, -1))
+            z = z_tta[i]
+            x = torch.cat([h_state + z, torch.cat([h_offset + z, h_target + z], -1) + z_target[:, i]], -1)
+            h, c = self.lstm(x, (h, c))
+            y = self.decoder(h)
+            root_vel = y[:, P:P + 3] * self.droot_std
+            logits = y[:, P + 4:]
+            nxt = dict(local=cur["local"] + y[:, :P].reshape(B, self.J - 1, 3) * self.dlocal_std,
+                       root=cur["root"] + root_vel, facing=cur["facing"] + y[:, P + 3] * self.dfacing_std[0],
+                       contacts=torch.sigmoid(logits), root_vel=root_vel)
+            for k in ("local", "root", "facing", "contacts", "root_vel"):
+                outs[k].append(nxt[k])
+            outs["contact_logits"].append(logits)
+            if beta > 0.0 and i + 1 < N:
+                use = torch.rand(B, device=dev, generator=generator) < beta
+                m = use.float()
+                nxt = dict(local=torch.where(use[:, None, None], local[:, i + 1], nxt["local"]),
+                           root=torch.where(use[:, None], root[:, i + 1], nxt["root"]),
+                           facing=torch.where(use, facing[:, i + 1], nxt["facing"]),
+                           contacts=m[:, None] * contacts[:, i + 1] + (1 - m[:, None]) * nxt["contacts"],
+                           root_vel=torch.where(use[:, None], vel[:, i + 1, r], nxt["root_vel"]))
+            cur = nxt
+        res = {k: torch.stack(v, 1) for k, v in outs.items()}
+        res["positions"] = self.to_global(res["local"], res["root"], res["facing"])  # (B, N, J, 3)
+        return res
+
+
+def rmi_losses(pred: dict, batch: dict, model: RMINet, cfg: RMILossConfig) -> dict:
+    """L1 reconstruction losses (per frame: L1 norm over the dimensions; mean over batch and frames).
+
+    pos: global positions, root: root position (both in ``length_unit_cm``), contacts: probabilities.
+    """
+    u = cfg.length_unit_cm
+    gt_pos = model.to_global(batch["local"][:, 1:], batch["root"][:, 1:], batch["facing"][:, 1:])  # (B,N,J,3)
+    pos = (pred["positions"] - gt_pos).abs().sum((-1, -2)).mean() / u
+    root = (pred["root"] - batch["root"][:, 1:]).abs().sum(-1).mean() / u
+    contacts = (pred["contacts"] - batch["contacts"][:, 1:]).abs().sum(-1).mean()
+    total = cfg.w_pos * pos + cfg.w_root * root + cfg.w_contacts * contacts
+    return dict(total=total, pos=pos, root=root, contacts=contacts)
+
+
+# ----- training -----
+
+def train_rmi(data: list[str] | str, out: str, max_steps: int | None = None, preset: str = "cpu",
+              config: RMIConfig | None = None, resume: bool = False, device: str = "cpu",
+              progress: bool = True, skeleton: str | None = None) -> dict:
+    """Train (or resume) an RMI run in ``out`` with the main model's curriculum; returns a summary.
+
+    ``config`` overrides ``preset``. Writes RUN/config.json, RUN/metrics.jsonl and
+    RUN/checkpoint-{last,best}.pt (``ck["config"]["kind"] == "rmi"``).
+    """
+    from keydance.checkpoint import load_checkpoint, save_checkpoint
+    from keydance.data import load_clips, read_index
+    from keydance.features import FEATURE_VERSION
+    from keydance.train import (Curriculum, _control_stats, _examples, machine, resolve_data, set_seed,
+                                validate, validation_windows)
+    from keydance.windows import WindowSampler, to_torch, window_stats
+
+    data = [str(data)] if isinstance(data, (str, Path)) else [str(d) for d in data]
+    if device == "cuda" and not torch.cuda.is_available():
+        raise KeydanceError("--device cuda was asked for but no CUDA GPU is available")
+    dev = torch.device(device)
+    run = Path(out)
+    run.mkdir(parents=True, exist_ok=True)
+    last_path, best_path = run / "checkpoint-last.pt", run / "checkpoint-best.pt"
+    ck = None
+    if resume:
+        if not last_path.is_file():
+            raise KeydanceError("--resume: no checkpoint-last.pt to resume from", run)
+        ck = load_checkpoint(last_path)
+        cfg = RMIConfig.from_dict(ck["config"])
+    else:
+        if last_path.exists():
+            raise KeydanceError("run folder already has a checkpoint; pass --resume or choose a new --out",
+                                run)
+        cfg = config if config is not None else rmi_preset(preset)
+    tc = cfg.train
+    set_seed(tc.seed)
+    cache = resolve_data(data, run, skeleton)
+    index = read_index(cache)
+    skel = Skeleton.from_dict(index["skeleton"])
+    train_clips = load_clips(cache, index, split="train")
+    test_clips = load_clips(cache, index, split="test")
+    if not train_clips:
+        raise KeydanceError("no training clips in the data", cache)
+    sampler = WindowSampler(train_clips, skel, mirror=tc.mirror)
+    if sampler.lengths.max() < tc.min_len_start + 2:
+        raise KeydanceError("every training clip is shorter than the shortest transition", cache)
+    net = RMINet(cfg.model, skel)
+    if ck is not None:
+        net.load_state_dict(ck["model"])
+    else:
+        net.set_stats(window_stats(sampler, np.random.default_rng([tc.seed, 12345])))
+    net.to(dev)
+    opt = torch.optim.Adam(net.parameters(), lr=tc.lr, betas=tuple(cfg.optim.betas),
+                           amsgrad=cfg.optim.amsgrad)
+    step, epoch, batch_in_epoch, best, wall = 0, 0, 0, math.inf, 0.0
+    if ck is not None:
+        opt.load_state_dict(ck["optimizer"])
+        step, epoch, batch_in_epoch = ck["step"], ck["epoch"], ck["curriculum"]["batch_in_epoch"]
+        best = ck.get("best_val") or math.inf
+        wall = ck.get("wall_time_s") or 0.0
+        torch.set_rng_state(ck["rng"]["torch"])
+    cur = Curriculum(tc)
+    per_epoch = tc.batches_per_epoch or max(1, sampler.num_windows(cur.lengths(epoch)[1], tc.window_stride)
+                                            // tc.batch_size)
+    val_windows = validation_windows(test_clips, tc.val_lengths, tc.val_stride, tc.val_max_windows)
+    test_features = [c.features for c in test_clips]
+    metrics_log = run / "metrics.jsonl"
+    (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+    t0 = time.time()
+
+    def beta() -> float:
+        return cur.beta(epoch) if cfg.optim.scheduled_sampling else 0.0
+
+    def state(best_val):
+        return dict(
+            model=net.state_dict(), optimizer=opt.state_dict(), config=cfg.to_dict(), skeleton=skel.to_dict(),
+            feature_version=FEATURE_VERSION, step=step, epoch=epoch,
+            curriculum=dict(zip(("min_len", "max_len"), cur.lengths(epoch)), batch_in_epoch=batch_in_epoch,
+                            per_epoch=per_epoch, beta=beta()),
+            rng=dict(torch=torch.get_rng_state(), numpy_seed=tc.seed), best_val=best_val,
+            data_stats=_control_stats(index), examples=_examples(train_clips, skel),
+            wall_time_s=wall + (time.time() - t0), machine=machine(), data=data,
+            split={c["name"]: c["split"] for c in index["clips"]},
+        )
+
+    def log_line(rec):
+        with open(metrics_log, "a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max_steps, initial=step, desc="train rmi", unit="step", dynamic_ncols=True)
+    net.train()
+    frames_done, t_rate = 0, time.time()
+    while not cur.done(epoch) and (max_steps is None or step < max_steps):
+        min_len, max_len = cur.lengths(epoch)
+        rng = np.random.default_rng([tc.seed, 0, step])  # the main loop's draws of step s (rank 0)
+        length = int(min(int(rng.integers(min_len, max_len + 1)), sampler.lengths.max() - 1))
+        batch = to_torch(sampler.sample(rng, tc.batch_size, length), dev)
+        gen = torch.Generator(device=dev).manual_seed(int(rng.integers(2**62)))
+        pred = net(batch, beta=beta(), generator=gen)
+        losses = rmi_losses(pred, batch, net, cfg.loss)
+        for name, value in losses.items():
+            if not torch.isfinite(value):
+                raise KeydanceError(f"training stopped: loss term {name!r} is not finite at step {step + 1}; "
+                                    f"the last good checkpoint is kept", last_path)
+        opt.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        if tc.grad_clip:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), tc.grad_clip)
+        opt.step()
+        step += 1
+        batch_in_epoch += 1
+        frames_done += tc.batch_size * length
+        if step % tc.log_every == 0 or step == 1:
+            rate = frames_done / max(time.time() - t_rate, 1e-9)
+            log_line(dict(step=step, epoch=epoch, length=length, beta=round(beta(), 4),
+                          frames_per_s=round(rate, 1),
+                          **{k: round(float(v.detach()), 6) for k, v in losses.items()}))
+            frames_done, t_rate = 0, time.time()
+            if bar is not None:
+                bar.set_postfix(loss=f"{float(losses['total']):.3f}", ep=epoch, len=length, fps=f"{rate:.0f}")
+        if bar is not None:
+            bar.update(1)
+        if batch_in_epoch >= per_epoch:
+            val = validate(net, skel, test_features, val_windows, dev) if val_windows else None
+            epoch += 1
+            batch_in_epoch = 0
+            if val is not None:
+                log_line(dict(step=step, epoch=epoch - 1, validation={str(k): v for k, v in val.items()}))
+            improved = val is not None and val["mean_LRP"] < best
+            best = val["mean_LRP"] if improved else best
+            save_checkpoint(state(best), last_path)
+            if improved:
+                save_checkpoint(state(best), best_path)
+        elif step % tc.checkpoint_every == 0:
+            save_checkpoint(state(best), last_path)
+    save_checkpoint(state(best), last_path)
+    if not best_path.exists():
+        save_checkpoint(state(best), best_path)
+    if bar is not None:
+        bar.close()
+    return dict(step=step, epoch=epoch, best_val=best, run=str(run))
+
+
+# ----- inference -----
+
+def build_rmi(ck: dict) -> tuple[RMINet, RMIConfig, Skeleton]:
+    """The RMINet of a loaded checkpoint (``keydance.checkpoint.load_checkpoint``), in eval mode."""
+    if ck.get("config", {}).get("kind") != KIND:
+        kind = ck.get("config", {}).get("kind")
+        raise KeydanceError(f"not an RMI checkpoint (config kind {kind!r}); "
+                            "train one with python -m keydance.baselines.rmi train")
+    cfg = RMIConfig.from_dict(ck["config"])
+    skel = Skeleton.from_dict(ck["skeleton"])
+    net = RMINet(cfg.model, skel)
+    try:
+        net.load_state_dict(ck["model"])
+    except RuntimeError:
+        raise KeydanceError("RMI checkpoint weights do not match its config") from None
+    net.eval()
+    return net, cfg, skel
+
+
+def predict_fn_from_checkpoint(ck: dict, batch_size: int = 256):
+    """(predict_fn, skeleton): a ``keydance.evaluate.PredictFn`` for a loaded RMI checkpoint."""
+    from keydance.inference import model_predict_fn
+
+    net, _, skel = build_rmi(ck)
+    return model_predict_fn(net, skel, batch_size=batch_size), skel
+
+
+# ----- command line -----
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m keydance.baselines.rmi",
+                                description="the RMI baseline (Harvey et al. 2020) on keydance data")
+    sub = p.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train RMI with the main model's curriculum and step budget")
+    t.add_argument("--data", nargs="+", required=True, help="data folders, clips or a prepared cache")
+    t.add_argument("--out", required=True, metavar="RUN")
+    t.add_argument("--max-steps", type=int)
+    t.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
+    t.add_argument("--config", help='TOML or JSON file of overrides, e.g. {"model": {"lstm_hidden": 512}}')
+    t.add_argument("--resume", action="store_true")
+    t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    t.add_argument("--seed", type=int)
+    t.add_argument("--skeleton")
+    t.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
+    t.add_argument("--quiet", action="store_true")
+    t.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    try:
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        cfg = None if args.resume else build_rmi_config(args.preset, args.config, args.seed)
+        s = train_rmi(args.data, args.out, max_steps=args.max_steps, preset=args.preset, config=cfg,
+                      resume=args.resume, device=args.device, progress=not args.quiet, skeleton=args.skeleton)
+    except KeydanceError as err:
+        if args.debug:
+            raise
+        print(f"keydance: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("keydance: interrupted", file=sys.stderr)
+        return 130
+    print(f"step {s['step']}, epoch {s['epoch']}, best validation LRP {s['best_val']:.2f} -> {s['run']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
