@@ -21,7 +21,7 @@ import torch
 
 from keydance.checkpoint import load_checkpoint, save_checkpoint
 from keydance.data import load_clips, prepare, read_index
-from keydance.errors import KeydanceError
+from keydance.errors import KeydanceError, atomic_write
 from keydance.features import FEATURE_VERSION
 from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, RunConfig
@@ -126,6 +126,8 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
     run = Path(out)
     if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
+        for stale in run.glob(".checkpoint-*.pt.*.tmp"):  # half-written by a killed run
+            stale.unlink(missing_ok=True)
     last_path, best_path = run / "checkpoint-last.pt", run / "checkpoint-best.pt"
     ck = None
     if resume:
@@ -183,7 +185,19 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
     test_features = [c.features for c in test_clips]
     metrics_log = run / "metrics.jsonl"
     if rank == 0:
-        (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+        with atomic_write(run / "config.json", "w") as fh:
+            fh.write(json.dumps(cfg.to_dict(), indent=1))
+        if ck is not None and metrics_log.is_file():
+            # Steps after the checkpoint are replayed: drop their records (and any line a kill cut).
+            keep = []
+            for line in metrics_log.read_text().splitlines():
+                try:
+                    if json.loads(line)["step"] <= step:
+                        keep.append(line)
+                except (ValueError, KeyError):
+                    pass
+            with atomic_write(metrics_log, "w") as fh:
+                fh.write("".join(x + "\n" for x in keep))
 
     def state(best_val):
         return dict(
@@ -220,7 +234,7 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
         gen = torch.Generator(device=dev).manual_seed(int(rng.integers(2**62)))
         pred = model(batch, beta=cur.beta(epoch), generator=gen)
         losses = compute_losses(pred, batch, net, cfg.loss, batch["bones"], use_key=not tc.no_key_loss)
-        for name, value in losses.items():
+        for name, value in sorted(losses.items(), key=lambda kv: kv[0] == "total"):  # name a term first
             if not torch.isfinite(value):
                 raise KeydanceError(f"training stopped: loss term {name!r} is not finite at step {step + 1}; "
                                     f"the last good checkpoint is kept", last_path)

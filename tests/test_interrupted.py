@@ -272,8 +272,6 @@ def test_resume_ignores_a_half_written_temporary_file(tiny, tmp_path):
     assert load_checkpoint(run / "checkpoint-last.pt")["step"] == 3
 
 
-@pytest.mark.xfail(strict=True, reason="train.py leaves the half-written .tmp of a killed run in RUN for good "
-                   "(one checkpoint's size each time); see the issue-6 report for the change")
 def test_resume_removes_stale_temporary_files(tiny, tmp_path):
     folder, cache, cfg = tiny
     run = tmp_path / "run"
@@ -336,8 +334,6 @@ def test_non_finite_loss_stops_with_the_step_and_term(tiny, tmp_path):
     assert ck["step"] == step - 1  # the last step whose loss was finite
 
 
-@pytest.mark.xfail(strict=True, reason="train.py checks 'total' first, so the message names 'total' rather "
-                   "than the term that went non-finite; see the issue-6 report for the change")
 def test_non_finite_loss_names_a_component_term(tiny, tmp_path):
     folder, cache, _ = tiny
     cfg = tmp_path / "explode.json"
