@@ -63,9 +63,15 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
 
 
 def build_model(ck: dict):
-    """The network of a checkpoint, weights loaded, in eval mode."""
+    """The network of a checkpoint (keydance's or the RMI baseline's), weights loaded, in eval
+    mode: (net, config, skeleton)."""
     from keydance.model import KeydanceNet, RunConfig
     from keydance.skeleton import Skeleton
+
+    if ck["config"].get("kind") == "rmi":
+        from keydance.baselines.rmi import build_rmi
+
+        return build_rmi(ck)
 
     cfg = RunConfig.from_dict(ck["config"])
     skeleton = Skeleton.from_dict(ck["skeleton"])
