@@ -206,7 +206,7 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
             curriculum=dict(zip(("min_len", "max_len"), cur.lengths(epoch)), batch_in_epoch=batch_in_epoch,
                             per_epoch=per_epoch, beta=cur.beta(epoch)),
             rng=dict(torch=torch.get_rng_state(), numpy_seed=tc.seed), best_val=best_val,
-            data_stats=_control_stats(index), examples=_examples(train_clips, skel),
+            data_stats=_control_stats(index), examples=_examples(train_clips, skel, index),
             wall_time_s=wall + (time.time() - t0), machine=machine(), data=[str(d) for d in data],
             split={c["name"]: c["split"] for c in index["clips"]},
         )
@@ -291,7 +291,7 @@ def _control_stats(index: dict) -> dict:
     return {k: s[k] for k in keys if k in s}
 
 
-def _examples(clips, skel: Skeleton, frames: int = 300) -> dict:
+def _examples(clips, skel: Skeleton, index: dict, frames: int = 300) -> dict:
     """A short stretch of one training clip (global cm), for the demo's keyframes and controls."""
     from keydance.features import positions_from_features
 
@@ -300,4 +300,5 @@ def _examples(clips, skel: Skeleton, frames: int = 300) -> dict:
     n = min(frames, f.num_frames)
     pos = positions_from_features(f.root_position[:n].astype(np.float64), f.facing_angle[:n].astype(np.float64),
                                   f.local_positions[:n].astype(np.float64), skel.root_index)
-    return dict(name=c.name, positions=torch.tensor(pos, dtype=torch.float32))
+    fps = next((float(e["fps"]) for e in index["clips"] if e["name"] == c.name and "fps" in e), 30.0)
+    return dict(name=c.name, positions=torch.tensor(pos, dtype=torch.float32), fps=fps)
