@@ -247,7 +247,7 @@ def test_loss_terms_match_hand_computation(N):
     # The loss weights are the paper's.
     assert (cfg.loss.w_rec, cfg.loss.w_con, cfg.loss.w_root, cfg.loss.w_key, cfg.loss.w_vfac) == (0.3, 0.2, 0.15, 0.2, 0.15)
     no_key = compute_losses(pred, batch, net, cfg.loss, batch["bones"], use_key=False)
-    assert abs(float(got["total"] - no_key["total"]) - 0.2 * want["key"]) < 1e-4 * max(1, want["key"])
+    assert abs(float(got["total"] - no_key["total"].detach()) - 0.2 * want["key"]) < 1e-4 * max(1, want["key"])
 
 
 def test_velocity_factors_of_prediction_are_differentiable():

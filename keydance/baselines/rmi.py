@@ -424,7 +424,7 @@ def train_rmi(data: list[str] | str, out: str, max_steps: int | None = None, pre
             curriculum=dict(zip(("min_len", "max_len"), cur.lengths(epoch)), batch_in_epoch=batch_in_epoch,
                             per_epoch=per_epoch, beta=beta()),
             rng=dict(torch=torch.get_rng_state(), numpy_seed=tc.seed), best_val=best_val,
-            data_stats=_control_stats(index), examples=_examples(train_clips, skel),
+            data_stats=_control_stats(index), examples=_examples(train_clips, skel, index),
             wall_time_s=wall + (time.time() - t0), machine=machine(), data=data,
             split={c["name"]: c["split"] for c in index["clips"]},
         )
