@@ -85,9 +85,14 @@ def generate(net, reqs: list[Request], skeleton: Skeleton, batch_size: int = 256
             r1 = world["root"][:, 0].copy()
             r1[:, 1] = 0.0
             pos = rotate_y(pred, np.broadcast_to(o1[:, None], pred.shape[:2])) + r1[:, None, None]
+            # The network ends near keyframe k2, not on it; spread what is left over the whole
+            # transition (weight (t-k1)/N) so that k2 is met exactly without a jump at the end.
+            key2 = np.stack([reqs[i].key2 for i in chunk])
+            ramp = np.arange(1, N + 1, dtype=np.float64) / N
+            pos = pos + ramp[None, :, None, None] * (key2 - pos[:, -1])[:, None]
             for b, i in enumerate(chunk):
                 out = np.concatenate([reqs[i].key1[None], pos[b]], 0)
-                out[-1] = reqs[i].key2  # the keyframe pose appears exactly
+                out[-1] = reqs[i].key2  # exact, not merely within rounding
                 results[i] = out
     return results  # type: ignore[return-value]
 
