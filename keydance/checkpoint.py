@@ -90,3 +90,13 @@ def checkpoint_info(path: str | os.PathLike) -> dict:
                 parameters=int(params), feature_version=ck.get("feature_version"),
                 curriculum=ck.get("curriculum"), best_val=ck.get("best_val"),
                 wall_time_s=ck.get("wall_time_s"), machine=ck.get("machine"))
+
+
+def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
+    """A copy of a checkpoint for shipping: everything but the optimiser state (which only
+    ``--resume`` needs), so the file is a third of the size."""
+    ck = load_checkpoint(src)
+    ck = {k: v for k, v in ck.items() if k != "optimizer"}
+    ck["slim_of"] = dict(step=ck.get("step"), source=Path(src).name)
+    save_checkpoint(ck, dst)
+    return ck

@@ -173,6 +173,9 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
     opt = torch.optim.Adam(net.parameters(), lr=tc.lr)
     step, epoch, batch_in_epoch, best, wall = 0, 0, 0, math.inf, 0.0
     if ck is not None:
+        if "optimizer" not in ck:
+            raise KeydanceError("this checkpoint has no optimiser state (a slimmed, shipped model); "
+                                "it cannot be resumed", last_path)
         opt.load_state_dict(ck["optimizer"])
         step, epoch, batch_in_epoch = ck["step"], ck["epoch"], ck["curriculum"]["batch_in_epoch"]
         best = ck.get("best_val") or math.inf
