@@ -14,7 +14,9 @@ import os
 import platform
 import random
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -69,6 +71,29 @@ class Curriculum:
         return max(self.cfg.ss_min, self.cfg.ss_decay ** epoch)
 
 
+@dataclass(frozen=True)
+class Method:
+    """What the loop needs to know of a model: how to read its config, build it, optimise it
+    and score it. The loop itself is the same for every method (Pan et al., RMI)."""
+
+    config_from_dict: Callable[[dict], Any]
+    build_net: Callable[[Any, Skeleton], torch.nn.Module]
+    optimizer: Callable[[Any, Any], torch.optim.Optimizer]  # (parameters, config)
+    losses: Callable[[dict, dict, torch.nn.Module, Any], dict]  # (pred, batch, net, config)
+    beta: Callable[[Any, "Curriculum", int], float]  # scheduled-sampling probability at an epoch
+    name: str = "train"
+
+
+PAN = Method(
+    config_from_dict=RunConfig.from_dict,
+    build_net=lambda cfg, skel: KeydanceNet(cfg.model, skel),
+    optimizer=lambda params, cfg: torch.optim.Adam(params, lr=cfg.train.lr),
+    losses=lambda pred, batch, net, cfg: compute_losses(pred, batch, net, cfg.loss, batch["bones"],
+                                                        use_key=not cfg.train.no_key_loss),
+    beta=lambda cfg, cur, epoch: cur.beta(epoch),
+)
+
+
 def validation_windows(clips, lengths, stride: int, cap: int):
     """Fixed (clip, k1) picks per length, SPEC 7's protocol, evenly thinned to at most ``cap``."""
     out = {}
@@ -106,8 +131,8 @@ def validate(net: KeydanceNet, skeleton: Skeleton, features, windows: dict, devi
     return res
 
 
-def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = None, resume: bool = False,
-          device: str = "cpu", progress: bool = True, skeleton: str | None = None) -> dict:
+def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: bool = False,
+          device: str = "cpu", progress: bool = True, skeleton: str | None = None, method: Method = PAN) -> dict:
     """Train (or resume) a run in ``out``; returns a summary. Under torchrun, uses DDP."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -134,7 +159,7 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
         if not last_path.is_file():
             raise KeydanceError("--resume: no checkpoint-last.pt to resume from", run)
         ck = load_checkpoint(last_path)
-        cfg = RunConfig.from_dict(ck["config"])
+        cfg = method.config_from_dict(ck["config"])
     elif last_path.exists() and rank == 0:
         raise KeydanceError("run folder already has a checkpoint; pass --resume or choose a new --out", run)
     tc = cfg.train
@@ -158,7 +183,7 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
     sampler = WindowSampler(train_clips, skel, mirror=tc.mirror)
     if sampler.lengths.max() < tc.min_len_start + 2:
         raise KeydanceError("every training clip is shorter than the shortest transition", cache)
-    net = KeydanceNet(cfg.model, skel).to(dev)
+    net = method.build_net(cfg, skel).to(dev)
     if ck is not None:
         net.load_state_dict(ck["model"])
     else:
@@ -170,7 +195,7 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
         from torch.nn.parallel import DistributedDataParallel
 
         model = DistributedDataParallel(net, device_ids=[dev.index] if device == "cuda" else None)
-    opt = torch.optim.Adam(net.parameters(), lr=tc.lr)
+    opt = method.optimizer(net.parameters(), cfg)
     step, epoch, batch_in_epoch, best, wall = 0, 0, 0, math.inf, 0.0
     if ck is not None:
         if "optimizer" not in ck:
@@ -207,7 +232,7 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
             model=net.state_dict(), optimizer=opt.state_dict(), config=cfg.to_dict(), skeleton=skel.to_dict(),
             feature_version=FEATURE_VERSION, step=step, epoch=epoch,
             curriculum=dict(zip(("min_len", "max_len"), cur.lengths(epoch)), batch_in_epoch=batch_in_epoch,
-                            per_epoch=per_epoch, beta=cur.beta(epoch)),
+                            per_epoch=per_epoch, beta=method.beta(cfg, cur, epoch)),
             rng=dict(torch=torch.get_rng_state(), numpy_seed=tc.seed), best_val=best_val,
             data_stats=_control_stats(index), examples=_examples(train_clips, skel, index),
             wall_time_s=wall + (time.time() - t0), machine=machine(), data=[str(d) for d in data],
@@ -224,7 +249,7 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
     if rank == 0 and progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=max_steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
+        bar = tqdm(total=max_steps, initial=step, desc=method.name, unit="step", dynamic_ncols=True)
     model.train()
     frames_done, t_rate = 0, time.time()
     while not cur.done(epoch) and (max_steps is None or step < max_steps):
@@ -235,8 +260,9 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
         arr = sampler.sample(rng, tc.batch_size, length)
         batch = to_torch(arr, dev)
         gen = torch.Generator(device=dev).manual_seed(int(rng.integers(2**62)))
-        pred = model(batch, beta=cur.beta(epoch), generator=gen)
-        losses = compute_losses(pred, batch, net, cfg.loss, batch["bones"], use_key=not tc.no_key_loss)
+        beta = method.beta(cfg, cur, epoch)
+        pred = model(batch, beta=beta, generator=gen)
+        losses = method.losses(pred, batch, net, cfg)
         for name, value in sorted(losses.items(), key=lambda kv: kv[0] == "total"):  # name a term first
             if not torch.isfinite(value):
                 raise KeydanceError(f"training stopped: loss term {name!r} is not finite at step {step + 1}; "
@@ -251,7 +277,7 @@ def train(cfg: RunConfig, data: list[str], out: str, max_steps: int | None = Non
         frames_done += tc.batch_size * length * world
         if step % tc.log_every == 0 or step == 1:
             rate = frames_done / max(time.time() - t_rate, 1e-9)
-            rec = dict(step=step, epoch=epoch, length=length, beta=round(cur.beta(epoch), 4),
+            rec = dict(step=step, epoch=epoch, length=length, beta=round(beta, 4),
                        frames_per_s=round(rate, 1), **{k: round(float(v.detach()), 6) for k, v in losses.items()})
             log_line(rec)
             frames_done, t_rate = 0, time.time()

@@ -48,9 +48,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import sys
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -345,150 +343,38 @@ def rmi_losses(pred: dict, batch: dict, model: RMINet, cfg: RMILossConfig) -> di
 
 # ----- training -----
 
+def _rmi_optimizer(params, cfg: "RMIConfig"):
+    return torch.optim.Adam(params, lr=cfg.train.lr, betas=tuple(cfg.optim.betas), amsgrad=cfg.optim.amsgrad)
+
+
+def _method():
+    from keydance.train import Method
+
+    return Method(
+        config_from_dict=RMIConfig.from_dict,
+        build_net=lambda cfg, skel: RMINet(cfg.model, skel),
+        optimizer=_rmi_optimizer,
+        losses=lambda pred, batch, net, cfg: rmi_losses(pred, batch, net, cfg.loss),
+        beta=lambda cfg, cur, epoch: cur.beta(epoch) if cfg.optim.scheduled_sampling else 0.0,
+        name="train rmi",
+    )
+
+
 def train_rmi(data: list[str] | str, out: str, max_steps: int | None = None, preset: str = "cpu",
               config: RMIConfig | None = None, resume: bool = False, device: str = "cpu",
               progress: bool = True, skeleton: str | None = None) -> dict:
-    """Train (or resume) an RMI run in ``out`` with the main model's curriculum; returns a summary.
+    """Train (or resume) an RMI run in ``out`` with the main model's loop and curriculum (same
+    per-step random draws, same meaning of ``max_steps``); returns a summary.
 
     ``config`` overrides ``preset``. Writes RUN/config.json, RUN/metrics.jsonl and
     RUN/checkpoint-{last,best}.pt (``ck["config"]["kind"] == "rmi"``).
     """
-    from keydance.checkpoint import load_checkpoint, save_checkpoint
-    from keydance.data import load_clips, read_index
-    from keydance.features import FEATURE_VERSION
-    from keydance.train import (Curriculum, _control_stats, _examples, machine, resolve_data, set_seed,
-                                validate, validation_windows)
-    from keydance.windows import WindowSampler, to_torch, window_stats
+    from keydance.train import train
 
     data = [str(data)] if isinstance(data, (str, Path)) else [str(d) for d in data]
-    if device == "cuda" and not torch.cuda.is_available():
-        raise KeydanceError("--device cuda was asked for but no CUDA GPU is available")
-    dev = torch.device(device)
-    run = Path(out)
-    run.mkdir(parents=True, exist_ok=True)
-    last_path, best_path = run / "checkpoint-last.pt", run / "checkpoint-best.pt"
-    ck = None
-    if resume:
-        if not last_path.is_file():
-            raise KeydanceError("--resume: no checkpoint-last.pt to resume from", run)
-        ck = load_checkpoint(last_path)
-        cfg = RMIConfig.from_dict(ck["config"])
-    else:
-        if last_path.exists():
-            raise KeydanceError("run folder already has a checkpoint; pass --resume or choose a new --out",
-                                run)
-        cfg = config if config is not None else rmi_preset(preset)
-    tc = cfg.train
-    set_seed(tc.seed)
-    cache = resolve_data(data, run, skeleton)
-    index = read_index(cache)
-    skel = Skeleton.from_dict(index["skeleton"])
-    train_clips = load_clips(cache, index, split="train")
-    test_clips = load_clips(cache, index, split="test")
-    if not train_clips:
-        raise KeydanceError("no training clips in the data", cache)
-    sampler = WindowSampler(train_clips, skel, mirror=tc.mirror)
-    if sampler.lengths.max() < tc.min_len_start + 2:
-        raise KeydanceError("every training clip is shorter than the shortest transition", cache)
-    net = RMINet(cfg.model, skel)
-    if ck is not None:
-        net.load_state_dict(ck["model"])
-    else:
-        net.set_stats(window_stats(sampler, np.random.default_rng([tc.seed, 12345])))
-    net.to(dev)
-    opt = torch.optim.Adam(net.parameters(), lr=tc.lr, betas=tuple(cfg.optim.betas),
-                           amsgrad=cfg.optim.amsgrad)
-    step, epoch, batch_in_epoch, best, wall = 0, 0, 0, math.inf, 0.0
-    if ck is not None:
-        opt.load_state_dict(ck["optimizer"])
-        step, epoch, batch_in_epoch = ck["step"], ck["epoch"], ck["curriculum"]["batch_in_epoch"]
-        best = ck.get("best_val") or math.inf
-        wall = ck.get("wall_time_s") or 0.0
-        torch.set_rng_state(ck["rng"]["torch"])
-    cur = Curriculum(tc)
-    per_epoch = tc.batches_per_epoch or max(1, sampler.num_windows(cur.lengths(epoch)[1], tc.window_stride)
-                                            // tc.batch_size)
-    val_windows = validation_windows(test_clips, tc.val_lengths, tc.val_stride, tc.val_max_windows)
-    test_features = [c.features for c in test_clips]
-    metrics_log = run / "metrics.jsonl"
-    (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
-    t0 = time.time()
-
-    def beta() -> float:
-        return cur.beta(epoch) if cfg.optim.scheduled_sampling else 0.0
-
-    def state(best_val):
-        return dict(
-            model=net.state_dict(), optimizer=opt.state_dict(), config=cfg.to_dict(), skeleton=skel.to_dict(),
-            feature_version=FEATURE_VERSION, step=step, epoch=epoch,
-            curriculum=dict(zip(("min_len", "max_len"), cur.lengths(epoch)), batch_in_epoch=batch_in_epoch,
-                            per_epoch=per_epoch, beta=beta()),
-            rng=dict(torch=torch.get_rng_state(), numpy_seed=tc.seed), best_val=best_val,
-            data_stats=_control_stats(index), examples=_examples(train_clips, skel, index),
-            wall_time_s=wall + (time.time() - t0), machine=machine(), data=data,
-            split={c["name"]: c["split"] for c in index["clips"]},
-        )
-
-    def log_line(rec):
-        with open(metrics_log, "a") as fh:
-            fh.write(json.dumps(rec) + "\n")
-
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=max_steps, initial=step, desc="train rmi", unit="step", dynamic_ncols=True)
-    net.train()
-    frames_done, t_rate = 0, time.time()
-    while not cur.done(epoch) and (max_steps is None or step < max_steps):
-        min_len, max_len = cur.lengths(epoch)
-        rng = np.random.default_rng([tc.seed, 0, step])  # the main loop's draws of step s (rank 0)
-        length = int(min(int(rng.integers(min_len, max_len + 1)), sampler.lengths.max() - 1))
-        batch = to_torch(sampler.sample(rng, tc.batch_size, length), dev)
-        gen = torch.Generator(device=dev).manual_seed(int(rng.integers(2**62)))
-        pred = net(batch, beta=beta(), generator=gen)
-        losses = rmi_losses(pred, batch, net, cfg.loss)
-        for name, value in losses.items():
-            if not torch.isfinite(value):
-                raise KeydanceError(f"training stopped: loss term {name!r} is not finite at step {step + 1}; "
-                                    f"the last good checkpoint is kept", last_path)
-        opt.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        if tc.grad_clip:
-            torch.nn.utils.clip_grad_norm_(net.parameters(), tc.grad_clip)
-        opt.step()
-        step += 1
-        batch_in_epoch += 1
-        frames_done += tc.batch_size * length
-        if step % tc.log_every == 0 or step == 1:
-            rate = frames_done / max(time.time() - t_rate, 1e-9)
-            log_line(dict(step=step, epoch=epoch, length=length, beta=round(beta(), 4),
-                          frames_per_s=round(rate, 1),
-                          **{k: round(float(v.detach()), 6) for k, v in losses.items()}))
-            frames_done, t_rate = 0, time.time()
-            if bar is not None:
-                bar.set_postfix(loss=f"{float(losses['total']):.3f}", ep=epoch, len=length, fps=f"{rate:.0f}")
-        if bar is not None:
-            bar.update(1)
-        if batch_in_epoch >= per_epoch:
-            val = validate(net, skel, test_features, val_windows, dev) if val_windows else None
-            epoch += 1
-            batch_in_epoch = 0
-            if val is not None:
-                log_line(dict(step=step, epoch=epoch - 1, validation={str(k): v for k, v in val.items()}))
-            improved = val is not None and val["mean_LRP"] < best
-            best = val["mean_LRP"] if improved else best
-            save_checkpoint(state(best), last_path)
-            if improved:
-                save_checkpoint(state(best), best_path)
-        elif step % tc.checkpoint_every == 0:
-            save_checkpoint(state(best), last_path)
-    save_checkpoint(state(best), last_path)
-    if not best_path.exists():
-        save_checkpoint(state(best), best_path)
-    if bar is not None:
-        bar.close()
-    return dict(step=step, epoch=epoch, best_val=best, run=str(run))
+    cfg = config if config is not None else rmi_preset(preset)
+    return train(cfg, data, out, max_steps=max_steps, resume=resume, device=device, progress=progress,
+                 skeleton=skeleton, method=_method())
 
 
 # ----- inference -----
