@@ -61,8 +61,8 @@ def main() -> int:
     sampler = WindowSampler(clips, skel)
     rng = np.random.default_rng(0)
     stats = window_stats(sampler, rng)
-    print(f"| preset | parameters | batch | length | s/step | frames/s |")
-    print(f"| --- | --- | --- | --- | --- | --- |")
+    print("| preset | parameters | batch | length | s/step | frames/s |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for name in ("cpu", "paper"):
         cfg = preset(name)
         torch.manual_seed(0)
