@@ -101,7 +101,7 @@ PRESET_NOTES = {
     "paper": "every size the paper gives; for GPUs",
     "cpu": ("same topology; Transformer width 64 (8 heads of 8, feed-forward 64, controller "
             "output 128), FC layers 256/128, LSTMs 128 (so the position encoder is 256 wide); learning rate 1e-3 "
-            "instead of 1e-4 and 40 batches of 64 per epoch, because an hour on 2 cores is ~1% "
+            "instead of 1e-4 and 16 batches of 64 per epoch, because an hour on 2 cores is ~1% "
             "of the paper's 43 GPU hours of updates"),
 }
 
@@ -112,7 +112,7 @@ def preset(name: str) -> RunConfig:
     if name == "cpu":
         m = ModelConfig(enc_hidden=(256, 128), dec_hidden=(256, 128), tf_heads=8,
                         tf_head_dim=8, tf_ff=64, ctrl_out=128, lstm_hidden=128)
-        t = TrainConfig(lr=1e-3, batch_size=64, batches_per_epoch=40, checkpoint_every=50)
+        t = TrainConfig(lr=1e-3, batch_size=64, batches_per_epoch=16, checkpoint_every=50)
         return RunConfig(preset="cpu", model=m, train=t)
     raise KeydanceError(f"unknown preset {name!r}; choose cpu or paper")
 
