@@ -86,8 +86,14 @@ def test_bvh_round_trip_through_bvhio(tiny_cyprus, clip, tmp_path):
     # The file has the keyframes' bone lengths in every frame ...
     ref = bone_lengths(clip.select(skel.joints)[100], skel)
     assert np.abs(bone_lengths(world, skel) - ref).max() < 1e-3
-    # ... and follows the network's output (IK moves joints only by its bone-length noise).
-    assert np.linalg.norm(world - r.candidates[0].raw_positions, axis=-1).mean() < 3.0
+    # ... and follows the network's output: IK moves joints by no more than the output's own
+    # bone-length inconsistency, accumulated along the chains from the root (a barely trained
+    # test model's bones are several cm off; a trained one's about 1 cm).
+    raw = r.candidates[0].raw_positions
+    bone_noise = np.abs(bone_lengths(raw, skel) - ref).mean()
+    moved = np.linalg.norm(world - raw, axis=-1).mean()
+    print(f"IK moved joints {moved:.2f} cm on average; raw bone-length error {bone_noise:.2f} cm")
+    assert moved < 2.0 * bone_noise
 
 
 def test_npz_and_json_layouts(tiny_cyprus, clip, tmp_path):
