@@ -1,0 +1,85 @@
+"""`keydance inbetween`, the batch contract outside scorers use, against `evaluate`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import CYPRUS_23, MELODY, REPO, needs_data, run_cli
+
+SHIPPED = REPO / "checkpoints" / "melody.pt"
+
+
+def _write_requests(path, clip, starts, length):
+    path.write_text("".join(json.dumps({"clip": str(clip), "start": int(k), "length": length}) + "\n" for k in starts))
+
+
+@needs_data
+@pytest.mark.parametrize("N", [10, 50])
+def test_interpolation_through_inbetween_matches_evaluate(tmp_path, N):
+    from keydance.baselines.interpolation import predict
+    from keydance.evaluate import evaluate_method, window_starts
+    from keydance.io import load_motion
+    from keydance.metrics import aggregate, transition_metrics
+
+    clip = CYPRUS_23 / "Sophie_Sad.bvh"
+    motion = load_motion(clip)
+    starts = window_starts(motion.num_frames, N)
+    req = tmp_path / "req.jsonl"
+    _write_requests(req, clip, starts, N)
+    r = run_cli("inbetween", "--method", "interpolation", "--requests", req, "--out", tmp_path / "out.npz")
+    assert r.returncode == 0, r.stderr
+    with np.load(tmp_path / "out.npz") as z:
+        pred = np.stack([z[f"positions_{i}"] for i in range(len(starts))])
+        roots = np.stack([z[f"root_{i}"] for i in range(len(starts))])
+        assert [str(j) for j in z["joints"]] == list(motion.skeleton.joints)
+    gt = motion.select(motion.skeleton.joints)[starts[:, None] + np.arange(N + 1)]
+    assert pred.shape == gt.shape == (len(starts), N + 1, 24, 3)
+    np.testing.assert_allclose(roots, pred[:, :, motion.skeleton.root_index])
+    mine = aggregate(transition_metrics(pred, gt, motion.skeleton))
+    theirs = evaluate_method(predict, [motion], [N])["lengths"][N]
+    for key in ("LRP", "AVF", "ART"):
+        assert mine[key] == pytest.approx(theirs[key], abs=1e-9), key
+    assert mine["LRP"] > 1.0  # interpolation is not the ground truth
+
+
+@needs_data
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped checkpoint")
+def test_model_through_inbetween_keeps_keyframes(tmp_path):
+    from keydance.io import load_motion
+
+    clip = MELODY / "DANCE_W_4"
+    req = tmp_path / "req.jsonl"
+    req.write_text(json.dumps({"clip": str(clip), "start": 40, "length": 30}) + "\n"
+                   + json.dumps({"clip": str(clip), "start": 300, "length": 7}) + "\n")
+    r = run_cli("inbetween", "--checkpoint", SHIPPED, "--requests", req, "--out", tmp_path / "out.npz")
+    assert r.returncode == 0, r.stderr
+    pos = load_motion(clip).positions
+    with np.load(tmp_path / "out.npz") as z:
+        a, b = z["positions_0"], z["positions_1"]
+    assert a.shape == (31, 21, 3) and b.shape == (8, 21, 3)
+    np.testing.assert_allclose(a[[0, -1]], pos[[40, 70]], atol=1e-6)
+    np.testing.assert_allclose(b[[0, -1]], pos[[300, 307]], atol=1e-6)
+    assert np.linalg.norm(a[1:-1] - pos[41:70], axis=-1).mean() > 0.1  # generated, not copied
+
+
+@needs_data
+def test_bad_requests_are_one_line_errors(tmp_path):
+    clip = CYPRUS_23 / "Sophie_Sad.bvh"
+    req = tmp_path / "req.jsonl"
+    cases = {
+        "not json\n": ":1:",
+        json.dumps({"clip": str(clip), "start": 0}) + "\n": ":1:",
+        json.dumps({"clip": str(clip), "start": 0, "length": 10}) + "\n"
+        + json.dumps({"clip": str(clip), "start": 595, "length": 10}) + "\n": ":2:",
+        json.dumps({"clip": str(tmp_path / "missing.bvh"), "start": 0, "length": 10}) + "\n": "missing.bvh",
+    }
+    for text, where in cases.items():
+        req.write_text(text)
+        r = run_cli("inbetween", "--method", "interpolation", "--requests", req, "--out", tmp_path / "o.npz")
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+        assert where in lines[0], (where, lines[0])
+        assert not (tmp_path / "o.npz").exists()
