@@ -46,7 +46,6 @@ Choices and simplifications against the paper, all deliberate:
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from dataclasses import asdict, dataclass, field
@@ -57,7 +56,7 @@ import torch
 from torch import nn
 
 from keydance.errors import KeydanceError
-from keydance.model.config import TrainConfig, _apply
+from keydance.model.config import TrainConfig, _apply, read_overrides
 from keydance.model.config import preset as _main_preset
 from keydance.model.network import rotate_y
 from keydance.skeleton import Skeleton
@@ -141,27 +140,9 @@ def build_rmi_config(preset_name: str = "cpu", config_file: str | None = None,
     """A preset with a TOML / JSON file of overrides applied (unknown keys rejected)."""
     cfg = rmi_preset(preset_name)
     if config_file:
-        path = Path(config_file)
-        try:
-            text = path.read_text()
-        except (FileNotFoundError, IsADirectoryError):
-            raise KeydanceError("config file not found", path) from None
-        if path.suffix == ".toml":
-            import tomllib
-
-            try:
-                data = tomllib.loads(text)
-            except tomllib.TOMLDecodeError as err:
-                raise KeydanceError(f"not valid TOML ({err})", path) from None
-        else:
-            try:
-                data = json.loads(text)
-            except ValueError as err:
-                raise KeydanceError(f"not valid JSON ({err})", path) from None
-        if not isinstance(data, dict):
-            raise KeydanceError("config file must hold a table of overrides", path)
+        data = read_overrides(config_file)
         if data.get("kind", KIND) != KIND:
-            raise KeydanceError("config kind must be 'rmi'", path)
+            raise KeydanceError("config kind must be 'rmi'", config_file)
         _apply(cfg, data, "config")
     if seed is not None:
         cfg.train.seed = seed

@@ -134,28 +134,35 @@ def _apply(obj, updates: dict, where: str) -> None:
             setattr(obj, key, value)
 
 
+def read_overrides(config_file: str) -> dict:
+    """The table of overrides in a TOML or JSON config file."""
+    path = Path(config_file)
+    try:
+        text = path.read_text()
+    except (FileNotFoundError, IsADirectoryError):
+        raise KeydanceError("config file not found", path) from None
+    if path.suffix == ".toml":
+        import tomllib
+
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise KeydanceError(f"not valid TOML ({err})", path) from None
+    else:
+        try:
+            data = json.loads(text)
+        except ValueError as err:
+            raise KeydanceError(f"not valid JSON ({err})", path) from None
+    if not isinstance(data, dict):
+        raise KeydanceError("config file must hold a table of overrides", path)
+    return data
+
+
 def build_config(preset_name: str, config_file: str | None = None, ablation: str | None = None,
                  seed: int | None = None) -> RunConfig:
     cfg = preset(preset_name)
     if config_file:
-        path = Path(config_file)
-        try:
-            text = path.read_text()
-        except FileNotFoundError:
-            raise KeydanceError("config file not found", path) from None
-        if path.suffix == ".toml":
-            import tomllib
-
-            try:
-                data = tomllib.loads(text)
-            except tomllib.TOMLDecodeError as err:
-                raise KeydanceError(f"not valid TOML ({err})", path) from None
-        else:
-            try:
-                data = json.loads(text)
-            except ValueError as err:
-                raise KeydanceError(f"not valid JSON ({err})", path) from None
-        _apply(cfg, data, "config")
+        _apply(cfg, read_overrides(config_file), "config")
     if ablation:
         if ablation not in ABLATIONS:
             raise KeydanceError(f"unknown ablation {ablation!r}; choose from {', '.join(ABLATIONS)}")
