@@ -112,6 +112,21 @@ def build_parser() -> argparse.ArgumentParser:
 _EXTRA: list = []  # heavier commands register themselves here (see keydance/commands.py)
 
 
+def guarded(fn, debug: bool = False):
+    """Run ``fn()``; a KeydanceError becomes one stderr line and exit code 2 (unless ``debug``).
+    Returns (exit code, fn's result)."""
+    try:
+        return 0, fn()
+    except KeydanceError as err:
+        if debug:
+            raise
+        print(f"keydance: error: {err}", file=sys.stderr)
+        return 2, None
+    except KeyboardInterrupt:
+        print("keydance: interrupted", file=sys.stderr)
+        return 130, None
+
+
 def main(argv: list[str] | None = None) -> int:
     from keydance import commands, commands_eval, commands_synth  # noqa: F401  (register; no torch)
 
@@ -119,17 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if not args.debug else logging.DEBUG,
                         format="%(levelname)s %(message)s")
-    try:
-        result = args.func(args)
-    except KeydanceError as err:
-        if args.debug:
-            raise
-        print(f"keydance: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("keydance: interrupted", file=sys.stderr)
-        return 130
-    return int(result or 0)
+    code, result = guarded(lambda: args.func(args), args.debug)
+    return code or int(result or 0)
 
 
 if __name__ == "__main__":

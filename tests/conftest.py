@@ -33,6 +33,28 @@ def data_dir() -> Path:
     return DATA
 
 
+@pytest.fixture(scope="session")
+def tiny_cyprus(tmp_path_factory):
+    """A one-step checkpoint on the three Cyprus clips (quality is irrelevant to the export and
+    error tests that use it), made once per session."""
+    import json
+
+    if not CYPRUS_23.is_dir():
+        pytest.skip(f"motion data not found at {CYPRUS_23}")
+    base = tmp_path_factory.getbasetemp() / "tiny-cyprus"
+    ck = base / "checkpoint-last.pt"
+    if not ck.is_file():
+        from keydance.model import build_config
+        from keydance.train import train
+
+        base.mkdir(exist_ok=True)
+        cfg_file = base / "cfg.json"
+        cfg_file.write_text(json.dumps({"train": {"batches_per_epoch": 1, "batch_size": 4, "val_lengths": [5],
+                                                  "val_max_windows": 4}}))
+        train(build_config("cpu", str(cfg_file)), [str(CYPRUS_23)], str(base), max_steps=1, progress=False)
+    return ck
+
+
 def _keydance_command() -> list[str]:
     script = Path(sys.executable).parent / "keydance"
     return [str(script)] if script.is_file() else [sys.executable, "-m", "keydance"]

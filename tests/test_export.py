@@ -16,24 +16,6 @@ pytestmark = needs_data
 CLIP = CYPRUS_23 / "Theodora_Pleased.bvh"
 
 
-@pytest.fixture(scope="session")
-def tiny_cyprus(tmp_path_factory):
-    """A one-step checkpoint on the three Cyprus clips (quality is irrelevant to export), made
-    once per session in a folder the other test files reuse."""
-    base = tmp_path_factory.getbasetemp() / "tiny-cyprus"
-    ck = base / "checkpoint-last.pt"
-    if not ck.is_file():
-        from keydance.model import build_config
-        from keydance.train import train
-
-        base.mkdir(exist_ok=True)
-        cfg_file = base / "cfg.json"
-        cfg_file.write_text(json.dumps({"train": {"batches_per_epoch": 1, "batch_size": 4, "val_lengths": [5],
-                                                  "val_max_windows": 4}}))
-        train(build_config("cpu", str(cfg_file)), [str(CYPRUS_23)], str(base), max_steps=1, progress=False)
-    return ck
-
-
 @pytest.fixture(autouse=True, scope="module")
 def one_thread():
     # Small recurrent batches run fastest on one thread, and the test machine is shared.

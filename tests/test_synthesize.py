@@ -8,7 +8,6 @@ one. The rest use a one-step Cyprus checkpoint made once per session.
 
 from __future__ import annotations
 
-import json
 import os
 import warnings
 
@@ -25,23 +24,6 @@ CLIP = CYPRUS_23 / "Theodora_Pleased.bvh"
 
 
 # ----------------------------------------------------------------------------- fixtures
-
-@pytest.fixture(scope="session")
-def tiny_cyprus(tmp_path_factory):
-    """A one-step checkpoint on the Cyprus clips, shared with test_export.py's (same folder)."""
-    base = tmp_path_factory.getbasetemp() / "tiny-cyprus"
-    ck = base / "checkpoint-last.pt"
-    if not ck.is_file():
-        from keydance.model import build_config
-        from keydance.train import train
-
-        base.mkdir(exist_ok=True)
-        cfg_file = base / "cfg.json"
-        cfg_file.write_text(json.dumps({"train": {"batches_per_epoch": 1, "batch_size": 4, "val_lengths": [5],
-                                                  "val_max_windows": 4}}))
-        train(build_config("cpu", str(cfg_file)), [str(CYPRUS_23)], str(base), max_steps=1, progress=False)
-    return ck
-
 
 @pytest.fixture(scope="session")
 def trained_melody():

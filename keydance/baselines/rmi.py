@@ -51,14 +51,13 @@ import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 
 from keydance.errors import KeydanceError
 from keydance.model.config import TrainConfig, _apply, read_overrides
 from keydance.model.config import preset as _main_preset
-from keydance.model.network import rotate_y
+from keydance.model.network import copy_stats, local_to_global, register_stats
 from keydance.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -182,8 +181,7 @@ class RMINet(nn.Module):
         J = skeleton.num_joints
         self.J = J
         self.root_index = skeleton.root_index
-        for key, shape in self._stat_shapes().items():
-            self.register_buffer(key, torch.ones(shape) if key.endswith("std") else torch.zeros(shape))
+        register_stats(self, self._stat_shapes())
         e1, e2 = cfg.enc_hidden
         if e2 % 2:
             raise KeydanceError(f"model.enc_hidden[1] must be even (time-to-arrival embedding), got {e2}")
@@ -207,15 +205,11 @@ class RMINet(nn.Module):
                     droot_std=(3,), dfacing_std=(1,))
 
     def set_stats(self, stats: dict) -> None:
-        for key in STAT_KEYS:
-            buf = getattr(self, key)
-            buf.copy_(torch.as_tensor(np.asarray(stats[key]), dtype=torch.float32).reshape(buf.shape))
+        copy_stats(self, stats, STAT_KEYS)
 
     def to_global(self, local: torch.Tensor, root: torch.Tensor, facing: torch.Tensor) -> torch.Tensor:
         """(..., J-1, 3), (..., 3), (...,) -> (..., J, 3); the convention of ``KeydanceNet.to_global``."""
-        world = rotate_y(local, facing) + root[..., None, :]
-        r = self.root_index
-        return torch.cat([world[..., :r, :], root[..., None, :], world[..., r:, :]], -2)
+        return local_to_global(local, root, facing, self.root_index)
 
     # ----- the two additive modifiers -----
     def tta_embedding(self, tta: torch.Tensor) -> torch.Tensor:
@@ -410,20 +404,18 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    try:
+    from keydance.cli import guarded
+
+    def run():
         if args.threads:
             torch.set_num_threads(args.threads)
         cfg = None if args.resume else build_rmi_config(args.preset, args.config, args.seed)
-        s = train_rmi(args.data, args.out, max_steps=args.max_steps, preset=args.preset, config=cfg,
-                      resume=args.resume, device=args.device, progress=not args.quiet, skeleton=args.skeleton)
-    except KeydanceError as err:
-        if args.debug:
-            raise
-        print(f"keydance: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("keydance: interrupted", file=sys.stderr)
-        return 130
+        return train_rmi(args.data, args.out, max_steps=args.max_steps, preset=args.preset, config=cfg,
+                         resume=args.resume, device=args.device, progress=not args.quiet, skeleton=args.skeleton)
+
+    code, s = guarded(run, args.debug)
+    if code:
+        return code
     print(f"step {s['step']}, epoch {s['epoch']}, best validation LRP {s['best_val']:.2f} -> {s['run']}")
     return 0
 

@@ -22,6 +22,7 @@ encoder half independent of the network's own output, so it runs for all steps a
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -50,6 +51,26 @@ def rotate_y(v: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     return torch.stack([c * x + s * z, y, -s * x + c * z], -1)
 
 
+def local_to_global(local: torch.Tensor, root: torch.Tensor, facing: torch.Tensor, root_index: int) -> torch.Tensor:
+    """(..., J-1, 3) root-relative facing-frame positions, (..., 3) root, (...,) facing -> (..., J, 3)."""
+    world = rotate_y(local, facing) + root[..., None, :]
+    r = root_index
+    return torch.cat([world[..., :r, :], root[..., None, :], world[..., r:, :]], -2)
+
+
+def register_stats(module: nn.Module, shapes: dict[str, tuple]) -> None:
+    """Normalisation statistics as buffers (saved in checkpoints): std ones, means zeros."""
+    for key, shape in shapes.items():
+        module.register_buffer(key, torch.ones(shape) if key.endswith("std") else torch.zeros(shape))
+
+
+def copy_stats(module: nn.Module, stats: dict, keys) -> None:
+    """Fill the statistics buffers ``keys`` of ``module`` from arrays (any array type)."""
+    for key in keys:
+        buf = getattr(module, key)
+        buf.copy_(torch.as_tensor(np.asarray(stats[key]), dtype=torch.float32).reshape(buf.shape))
+
+
 class KeydanceNet(nn.Module):
     def __init__(self, cfg: ModelConfig, skeleton: Skeleton):
         super().__init__()
@@ -61,8 +82,7 @@ class KeydanceNet(nn.Module):
         self.register_buffer("part_weights", torch.tensor(skeleton.part_weights(), dtype=torch.float32))
         self.register_buffer("bone_index", torch.tensor(skeleton.bones, dtype=torch.long))
         self.register_buffer("contact_index", torch.tensor(skeleton.contact_indices, dtype=torch.long))
-        for key, shape in self._stat_shapes().items():
-            self.register_buffer(key, torch.ones(shape) if key.endswith("std") else torch.zeros(shape))
+        register_stats(self, self._stat_shapes())
         e1, e2 = cfg.enc_hidden
         d1, d2 = cfg.dec_hidden
         H = cfg.lstm_hidden
@@ -104,16 +124,13 @@ class KeydanceNet(nn.Module):
                     droot_std=(3,), dfacing_std=(1,), vel_std=(J, 3), vfac_mean=(5,), vfac_std=(5,),
                     traj_std=(3,))
 
-    def set_stats(self, stats: dict[str, torch.Tensor]) -> None:
-        for key in STAT_KEYS:
-            getattr(self, key).copy_(torch.as_tensor(stats[key], dtype=torch.float32).reshape(getattr(self, key).shape))
+    def set_stats(self, stats: dict) -> None:
+        copy_stats(self, stats, STAT_KEYS)
 
     # ----- helpers -----
     def to_global(self, local: torch.Tensor, root: torch.Tensor, facing: torch.Tensor) -> torch.Tensor:
         """(..., J-1, 3), (..., 3), (...,) -> (..., J, 3)."""
-        world = rotate_y(local, facing) + root[..., None, :]
-        r = self.root_index
-        return torch.cat([world[..., :r, :], root[..., None, :], world[..., r:, :]], -2)
+        return local_to_global(local, root, facing, self.root_index)
 
     def velocity_factors(self, vel: torch.Tensor) -> torch.Tensor:
         """(..., J, 3) -> (..., 5), differentiable (the norm is smoothed at zero)."""
