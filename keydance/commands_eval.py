@@ -36,11 +36,15 @@ def _read_requests(path: Path) -> list[dict]:
     return out
 
 
-def _method_fn(method: str, checkpoint: str | None):
+def _method_fn(method: str, checkpoint: str | None, follow: bool = True):
     """(predict_fn, skeleton or None) for a method name."""
-    if method == "interpolation":
+    if method in ("interpolation", "interpolation+follow"):
         from keydance.baselines.interpolation import predict
 
+        if method == "interpolation+follow":
+            from keydance.follow import following
+
+            return following(predict, None), None
         return predict, None
     if checkpoint is None:
         raise KeydanceError(f"--method {method} needs --checkpoint")
@@ -54,7 +58,7 @@ def _method_fn(method: str, checkpoint: str | None):
     from keydance.inference import model_predict_fn
 
     net, _, skel = build_model(ck)
-    return model_predict_fn(net, skel), skel
+    return model_predict_fn(net, skel, follow=follow), skel
 
 
 def _inbetween(args) -> None:
@@ -68,7 +72,7 @@ def _inbetween(args) -> None:
     if out.suffix.lower() != ".npz":
         raise KeydanceError("output must end in .npz", out)
     reqs = _read_requests(req_path)
-    fn, skel = _method_fn(args.method, args.checkpoint)
+    fn, skel = _method_fn(args.method, args.checkpoint, follow=not args.no_follow)
     motions: dict[str, object] = {}
     groups: dict[tuple[str, int], list[int]] = {}
     for i, r in enumerate(reqs):
@@ -115,8 +119,8 @@ def _evaluate(args) -> None:
     for name in args.methods:
         if name == "model":
             continue
-        if name not in ("interpolation", "rmi"):
-            raise KeydanceError(f"unknown method {name!r}; choose model, interpolation, rmi")
+        if name not in ("interpolation", "interpolation+follow", "rmi"):
+            raise KeydanceError(f"unknown method {name!r}; choose model, interpolation, interpolation+follow, rmi")
     for ck_path in args.checkpoint or []:
         from keydance.checkpoint import build_model, load_checkpoint
         from keydance.inference import model_predict_fn
@@ -130,13 +134,21 @@ def _evaluate(args) -> None:
             methods[f"RMI ({label})"] = fn
         else:
             net, _, s = build_model(ck)
-            methods[label] = model_predict_fn(net, s)
+            if args.follow in ("off", "both"):
+                methods[f"{label} (network only)"] = model_predict_fn(net, s, follow=False)
+            if args.follow in ("on", "both"):
+                methods[label] = model_predict_fn(net, s, follow=True)
         if skel is not None and s.name != skel.name:
             raise KeydanceError("checkpoints of different skeletons", ck_path)
         skel = s
         if args.split == "test":
             stems = {_stem(n) for n, sp in (ck.get("split") or {}).items() if sp == "test"}
             test_stems = stems if test_stems is None else test_stems & stems
+    if "interpolation+follow" in args.methods:
+        from keydance.baselines.interpolation import predict
+        from keydance.follow import following
+
+        methods = {"Interpolation + follow": following(predict, skel), **methods}
     if "interpolation" in args.methods:
         from keydance.baselines.interpolation import predict
 
@@ -192,7 +204,9 @@ def register(sub) -> None:
     b.add_argument("--checkpoint")
     b.add_argument("--requests", required=True, metavar="REQ.jsonl")
     b.add_argument("--out", required=True, metavar="OUT.npz")
-    b.add_argument("--method", choices=("model", "interpolation", "rmi"), default="model")
+    b.add_argument("--method", choices=("model", "interpolation", "interpolation+follow", "rmi"), default="model")
+    b.add_argument("--no-follow", action="store_true",
+                   help="model: the network's own speeds, without the velocity-factor following step")
     b.set_defaults(func=_inbetween)
 
     e = sub.add_parser("evaluate", help="LRP / AVF / ART and more per transition length (SPEC 7)")
@@ -203,6 +217,8 @@ def register(sub) -> None:
     e.add_argument("--split", choices=("test", "all"), default="test",
                    help="test: only the clips the checkpoint held out (default); all: every clip given")
     e.add_argument("--stride", type=int, default=25)
+    e.add_argument("--follow", choices=("on", "off", "both"), default="on",
+                   help="model rows with the velocity-factor following step, without it, or both")
     e.add_argument("--out", metavar="DIR")
     e.set_defaults(func=_evaluate)
 

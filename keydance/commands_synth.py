@@ -75,7 +75,8 @@ def _synthesize(args) -> None:
     with _warnings_to_stderr():
         result = synthesize(ck, keys, args.lengths, trajectory=args.trajectory, velocity_scale=args.velocity_scale,
                             part_scale=part_scale, velocity_curve=args.velocity_curve, part_factors=part_factors,
-                            foot_lock=args.foot_lock, variants=args.variants, seed=args.seed, device=args.device)
+                            foot_lock=args.foot_lock, variants=args.variants, seed=args.seed, device=args.device,
+                            follow=not args.no_follow)
     for k, out in enumerate(outs):
         result.save(out, variant=k, inputs=inputs)
         print(f"wrote {out}")
@@ -114,6 +115,8 @@ def register(sub) -> None:
     s.add_argument("--velocity-curve", metavar="CSV",
                    help="factors over time: frame + 5 columns, or a header frame,<part>,... naming some parts")
     s.add_argument("--foot-lock", action="store_true", help="pin planted feet, solve the legs by two-bone IK")
+    s.add_argument("--no-follow", action="store_true",
+                   help="keep the network's own speeds (skip the velocity-factor following step)")
     s.add_argument("--variants", type=int, default=1, metavar="K",
                    help="K candidates (perturbed controls); candidate k>0 is written to OUT-vK")
     s.add_argument("--seed", type=int, default=0)

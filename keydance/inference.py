@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from keydance.features import compute_features
+from keydance.follow import follow_factors
 from keydance.rotations import rotate_y
 from keydance.skeleton import Skeleton
 from keydance.windows import canonical, to_torch
@@ -67,9 +68,13 @@ def request_arrays(reqs: list[Request], skeleton: Skeleton) -> dict[str, np.ndar
     return out
 
 
-@torch.no_grad()
-def generate(net, reqs: list[Request], skeleton: Skeleton, batch_size: int = 256, device="cpu") -> list[np.ndarray]:
-    """Generated global positions (N+1, J, 3) per request, frames k1..k2 (the keys exactly)."""
+@torch.inference_mode()
+def generate(net, reqs: list[Request], skeleton: Skeleton, batch_size: int = 256, device="cpu",
+             follow: bool = True) -> list[np.ndarray]:
+    """Generated global positions (N+1, J, 3) per request, frames k1..k2 (the keys exactly).
+
+    follow: after the network, make the motion obey the requests' velocity factors
+    (``keydance.follow``); False gives the network's own motion (with the keyframe ramp)."""
     results: list[np.ndarray | None] = [None] * len(reqs)
     by_len: dict[int, list[int]] = {}
     for i, q in enumerate(reqs):
@@ -90,10 +95,13 @@ def generate(net, reqs: list[Request], skeleton: Skeleton, batch_size: int = 256
             key2 = np.stack([reqs[i].key2 for i in chunk])
             ramp = np.arange(1, N + 1, dtype=np.float64) / N
             pos = pos + ramp[None, :, None, None] * (key2 - pos[:, -1])[:, None]
+            key1 = np.stack([reqs[i].key1 for i in chunk])
+            pos = np.concatenate([key1[:, None], pos], 1)
+            pos[:, -1] = key2  # exact, not merely within rounding
+            if follow:
+                pos = follow_factors(pos, world["vfac"][:, 1:], skeleton)
             for b, i in enumerate(chunk):
-                out = np.concatenate([reqs[i].key1[None], pos[b]], 0)
-                out[-1] = reqs[i].key2  # exact, not merely within rounding
-                results[i] = out
+                results[i] = pos[b]
     return results  # type: ignore[return-value]
 
 
@@ -107,8 +115,8 @@ def requests_from_motion(positions: np.ndarray, feats, k1s, N: int) -> list[Requ
                     positions[k - 1] if k > 0 else None) for k in map(int, k1s)]
 
 
-def model_predict_fn(net, skeleton: Skeleton, batch_size: int = 256):
-    """A ``keydance.evaluate.PredictFn`` for a trained network."""
+def model_predict_fn(net, skeleton: Skeleton, batch_size: int = 256, follow: bool = True):
+    """A ``keydance.evaluate.PredictFn`` for a trained network (``follow``: see ``generate``)."""
     from keydance.features import motion_features
 
     cache: dict[int, tuple] = {}
@@ -122,6 +130,6 @@ def model_predict_fn(net, skeleton: Skeleton, batch_size: int = 256):
         reqs = []
         for k1, N in requests:
             reqs += requests_from_motion(pos, feats, [k1], int(N))
-        return np.stack(generate(net, reqs, skeleton, batch_size=batch_size))
+        return np.stack(generate(net, reqs, skeleton, batch_size=batch_size, follow=follow))
 
     return predict

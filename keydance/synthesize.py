@@ -219,7 +219,7 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
                velocity_curve: str | os.PathLike | None = None, part_factors: Mapping[str, float] | None = None,
                foot_lock: bool = False, variants: int = 1, seed: int = 0, fps: float | None = None,
                device: str = "cpu", lateral_cm: float = controls.VARIANT_LATERAL_CM,
-               factor_fraction: float = controls.VARIANT_FACTOR_FRACTION) -> Synthesis:
+               factor_fraction: float = controls.VARIANT_FACTOR_FRACTION, follow: bool = True) -> Synthesis:
     """Generate a dance through ``keyframes``.
 
     checkpoint: a .pt path or a loaded checkpoint dict.
@@ -238,6 +238,8 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     variants: K candidates; the first uses the controls as given, the others perturb them
         (lateral path offset up to ``lateral_cm``, factors times 1 +- ``factor_fraction`` per
         part and segment), seeded by ``seed``.
+    follow: make each segment obey its velocity factors after the network (``keydance.follow``);
+        False keeps the network's own speeds.
     Controls outside the training data's range issue ``controls.ControlWarning`` (also listed
     in ``Synthesis.warnings``); bad input raises ``KeydanceError``.
     """
@@ -285,7 +287,7 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     for _ in range(variants - 1):
         plans.append(controls.perturb(path, factors, key_frames, key_facing, rng, lateral_cm, factor_fraction))
 
-    raw = _generate(net, skel, keys, key_frames, plans, device)
+    raw = _generate(net, skel, keys, key_frames, plans, device, follow)
     rig, reference = _rig(keys, skel, key_frames, fps)
     candidates = [_finish(raw_c, traj, fac, keys, key_frames, skel, rig, reference, foot_lock, fps)
                   for raw_c, (traj, fac) in zip(raw, plans)]
@@ -306,7 +308,8 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
                      variant_spread=spread)
 
 
-def _generate(net, skel: Skeleton, keys: list[Keyframe], key_frames: np.ndarray, plans, device) -> list[np.ndarray]:
+def _generate(net, skel: Skeleton, keys: list[Keyframe], key_frames: np.ndarray, plans, device,
+              follow: bool = True) -> list[np.ndarray]:
     """Every segment of every candidate in one ``generate`` call; (T, J, 3) per candidate."""
     import torch
 
@@ -319,7 +322,7 @@ def _generate(net, skel: Skeleton, keys: list[Keyframe], key_frames: np.ndarray,
             reqs.append(Request(key1=keys[i].pose, key2=keys[i + 1].pose, trajectory=traj[f0:f1 + 1],
                                 factors=fac[f0:f1 + 1], before=keys[i].before))
     with torch.inference_mode():
-        segs = generate(net, reqs, skel, device=device)
+        segs = generate(net, reqs, skel, device=device, follow=follow)
     out = []
     S = len(keys) - 1
     for c in range(len(plans)):
