@@ -3,9 +3,10 @@ smoothness, on held-out melody clips with the shipped model.
 
     python benchmarks/bench_follow.py [--checkpoint checkpoints/melody.pt] [--per-clip 24]
 
-For each transition length and each ``smooth`` weight, prints LRP, the mean factor deviation
-g_v, AVF, the mean joint acceleration against the ground truth's, foot skating, bone-length
-error and the time per generated frame of the following step, pooled over the first
+For each transition length and each ``smooth`` / ``feet`` weight, prints LRP, the mean factor
+deviation g_v, AVF, the mean joint acceleration against the ground truth's, foot skating (on the
+ground truth's contact labels, as ``evaluate`` scores it, and on the motion's own labels, as
+``synthesize`` reports it), bone-length error and the time per generated frame of the step, pooled over the first
 ``--per-clip`` windows of four of the checkpoint's test clips (SPEC 7 windows).
 """
 
@@ -23,7 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 CLIPS = ("DANCE_C_2", "DANCE_R_4", "DANCE_T_5", "DANCE_W_11")
 
 
-from keydance.follow import ITERATIONS, LEARNING_RATE, SMOOTH  # noqa: E402
+from keydance.follow import FEET, ITERATIONS, LEARNING_RATE, SMOOTH  # noqa: E402
 
 
 def main() -> None:
@@ -32,7 +33,7 @@ def main() -> None:
     from keydance.follow import follow_factors
     from keydance.inference import model_predict_fn
     from keydance.io import load_motion
-    from keydance.metrics import concat, transition_metrics, velocity_factors_of
+    from keydance.metrics import _skate, concat, contact_labels, transition_metrics, velocity_factors_of
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default=str(REPO / "checkpoints" / "melody.pt"))
@@ -42,6 +43,7 @@ def main() -> None:
     ap.add_argument("--smooth", type=float, nargs="+", default=[0.25, SMOOTH, 1.0, 2.0])
     ap.add_argument("--iterations", type=int, nargs="+", default=[ITERATIONS])
     ap.add_argument("--lr", type=float, default=LEARNING_RATE)
+    ap.add_argument("--feet", type=float, nargs="+", default=[FEET])
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args()
     if args.threads:
@@ -62,22 +64,25 @@ def main() -> None:
             gt = pos[k1[:, None] + np.arange(N + 1)]
             raw = model_predict_fn(net, skel, follow=False)(m, [(int(k), N) for k in k1])
             cases.append((gt, raw, velocity_factors_of(gt, skel)))
-        rows = [("network only", None)] + [(f"smooth {s:g}, {it} its", (s, it)) for s in args.smooth
-                                            for it in args.iterations]
-        print(f"\nN = {N}\n| | LRP | g_v | AVF | acc / gt acc | foot skate | bone err | ms/frame |\n" + "|---" * 8 + "|")
+        rows = [("network only", None)] + [(f"smooth {s:g}, feet {f:g}, {it} its", (s, it, f))
+                                            for s in args.smooth for f in args.feet for it in args.iterations]
+        print(f"\nN = {N}\n| | LRP | g_v | AVF | acc / gt acc | foot skate | own-label skate | bone err | ms/frame |\n" + "|---" * 9 + "|")
         for label, s in rows:
-            parts, a_out, a_gt, t = [], [], [], 0.0
+            parts, a_out, a_gt, own, t = [], [], [], [], 0.0
             for gt, raw, target in cases:
                 t0 = time.perf_counter()
-                out = raw if s is None else follow_factors(raw, target, skel, smooth=s[0], iterations=s[1], lr=args.lr)
+                out = raw if s is None else follow_factors(raw, target, skel, smooth=s[0], iterations=s[1], feet=s[2],
+                                                      lr=args.lr)
                 t += time.perf_counter() - t0
                 parts.append(transition_metrics(out, gt, skel))
                 a_out.append(acc(out))
+                own.append(_skate(out, contact_labels(out, skel), skel))
                 a_gt.append(acc(gt))
             p = concat(parts)
             frames = sum(len(c[0]) for c in cases) * N
             print(f"| {label} | {p['lrp'].mean():.2f} | {p['g_v'].mean():.2f} | {(p['g_v'] < 1.0).mean():.2f} | "
                   f"{np.mean(a_out) / np.mean(a_gt):.2f} | {np.nanmean(p['foot_skate']):.2f} | "
+                  f"{np.nanmean(np.concatenate(own)):.2f} | "
                   f"{p['bone_error'].mean():.2f} | {1000 * t / frames:.3f} |")
 
 

@@ -1,23 +1,27 @@
 """Follow the velocity-factor controls: a short optimisation after the network (inference only).
 
 The network reads the velocity factors but, trained with a regression loss, it moves every part
-more slowly than asked (mean regression): on the melody test clips its arms ran 1.2 to 2.6
-cm/frame under the ground truth's factors at N = 50, and only 26% of transitions met the
-paper's AVF threshold. The factors are a control, so the output should obey them the way its
-root obeys the trajectory. ``follow_factors`` nudges the non-root joints of frames k1+1..k2-1
-(the keyframes and the root stay where they are) to minimise
+more slowly than asked (mean regression): on held-out melody clips at N = 50 its arms ran 1.2 to
+2.6 cm/frame under the ground truth's factors, and only a quarter of the transitions met the
+paper's AVF threshold of 1 cm/frame. The factors are a control, so the output should obey them,
+as its root obeys the trajectory. ``follow_factors`` moves the non-root joints of frames
+k1+1..k2-1 (the keyframes and the root stay where they are) to minimise
 
-    mean (f_t^i(X) - f*_t^i)^2                      the factors of the motion vs the controls
-  + bones  * mean (|bone_b(X)| - |bone_b(X_net)|)^2 keep the network's bone lengths
+    mean (f_t^i(X) - f*_t^i)^2                           factors of the motion vs the controls
+  + bones  * mean (|bone_b(X)| - |bone_b(X_net)|)^2      keep the network's bone lengths
+  + feet   * mean over planted feet |horizontal v|^2     feet the network planted stay planted
   + smooth * mean |second difference of (X - X_net)|^2   a smooth correction, no added jitter
-  + stay   * mean |X - X_net|^2                     stay near the network's motion
+  + stay   * mean |X - X_net|^2                          stay near the network's motion
 
-with Adam (autograd through the same differentiable factors as L_vfac). Measured on four melody
-test clips with the shipped model (24 transitions each, see ``benchmarks/bench_follow.py``):
-smooth = 1 keeps the mean joint acceleration at the ground truth's level (0.56 vs 0.56 cm/frame^2
-on DANCE_W_11 at N = 50; smooth = 0.1 overshoots to 0.77, smooth = 5 leaves the factors 0.89
-cm/frame off), takes the mean factor deviation from 1.37 to 0.48 cm/frame and lowers LRP
-(62.0 -> 60.3 cm at N = 50, 22.7 -> 18.7 at N = 10; 86.3 -> 86.9 at N = 150) and foot skating.
+with Adam for a fixed number of steps. "Planted" is the features' contact rule applied to the
+network's motion. The weights were chosen with ``benchmarks/bench_follow.py`` (shipped melody
+model, four held-out clips): smooth = 0.5 keeps the mean joint acceleration at the ground
+truth's level (ratio 0.94 to 1.03 over N = 10..150; the network alone is at 0.52 to 1.08, i.e.
+too still on long transitions) while taking AVF from 0.09-0.31 to about 0.9; feet = 4 takes the
+skating of the motion's own planted feet from 0.81 to 0.43 cm/frame at no cost in factors or
+LRP; 60 steps at lr 1 cm reach what 150 steps at 0.5 do within 0.1 cm/frame. Its effect on LRP
+is small and mixed (better at N = 10, a little worse at N = 150): the README shows both the
+network-only and the followed rows of every model.
 """
 
 from __future__ import annotations
@@ -30,13 +34,14 @@ from keydance.skeleton import Skeleton
 ITERATIONS = 60
 SMOOTH = 0.5
 BONES = 1.0
+FEET = 4.0
 STAY = 0.01
 LEARNING_RATE = 1.0  # cm per Adam step at most
 
 
 def follow_factors(positions: np.ndarray, factors: np.ndarray, skeleton: Skeleton, *,
                    iterations: int = ITERATIONS, smooth: float = SMOOTH, bones: float = BONES,
-                   stay: float = STAY, lr: float = LEARNING_RATE) -> np.ndarray:
+                   feet: float = FEET, stay: float = STAY, lr: float = LEARNING_RATE) -> np.ndarray:
     """positions: (B, N+1, J, 3) global cm, frames k1..k2 (frames 0 and N are the keyframes);
     factors: (B, N, 5) target velocity factors of frames k1+1..k2 (cm/frame).
     Returns the adjusted positions, same shape; frames 0 and N and the root joint unchanged.
@@ -51,7 +56,7 @@ def follow_factors(positions: np.ndarray, factors: np.ndarray, skeleton: Skeleto
         return positions.copy()
     x0 = positions.astype(np.float32)
     target = np.asarray(factors, np.float32)
-    problem = _Problem(x0, target, skeleton, smooth, bones, stay)
+    problem = _Problem(x0, target, skeleton, smooth, bones, stay, feet)
     delta = np.zeros_like(x0[:, 1:-1])
     m = np.zeros_like(delta)
     v = np.zeros_like(delta)
@@ -73,10 +78,18 @@ class _Problem:
     """The objective of the module docstring and its gradient with respect to the offsets of
     frames 1..N-1 (root entries masked to zero)."""
 
-    def __init__(self, x0, target, skeleton: Skeleton, smooth: float, bones: float, stay: float):
+    def __init__(self, x0, target, skeleton: Skeleton, smooth: float, bones: float, stay: float,
+                 feet: float = 0.0):
+        from keydance.metrics import contact_labels
+
         J = x0.shape[2]
         self.x0, self.target = x0, target
-        self.smooth, self.bones, self.stay = smooth, bones, stay
+        self.smooth, self.bones, self.stay, self.feet = smooth, bones, stay, feet
+        # Feet the network planted (the features' contact rule on its motion) stay planted:
+        # their horizontal speed at those frames is penalised.
+        self.feet_idx = np.asarray(skeleton.contact_indices)
+        planted = contact_labels(x0.astype(np.float64), skeleton)[:, 1:].astype(np.float32)  # (B, N, 4)
+        self.planted = planted / max(planted.size, 1)
         self.weights = skeleton.part_weights().T.astype(np.float32)  # (J, 5)
         b = skeleton.bones  # (child, parent) pairs; each joint is the child of one bone at most
         self.child, self.parent = b[:, 0], b[:, 1]
@@ -98,6 +111,11 @@ class _Problem:
         loss = float((err * err).mean()) if with_loss else 0.0
         g_speed = (2.0 / err.size) * err @ self.weights.T  # (B, N, J)
         g_vel = (g_speed / speed)[..., None] * vel
+        if self.feet:
+            fv = vel[:, :, self.feet_idx] * np.array([1.0, 0.0, 1.0], np.float32)  # horizontal
+            if with_loss:
+                loss += self.feet * float((self.planted * (fv * fv).sum(-1)).sum())
+            g_vel[:, :, self.feet_idx] += (2.0 * self.feet) * self.planted[..., None] * fv
         grad = g_vel[:, :-1] - g_vel[:, 1:]  # d/dx of frames 1..N-1
         # Bone lengths.
         e = x[:, 1:-1, self.child] - x[:, 1:-1, self.parent]  # the keyframes' bones are fixed
@@ -127,9 +145,10 @@ class _Problem:
 
 
 def objective_and_gradient(positions, factors, skeleton: Skeleton, delta, *, smooth: float = SMOOTH,
-                           bones: float = BONES, stay: float = STAY) -> tuple[float, np.ndarray]:
+                           bones: float = BONES, stay: float = STAY, feet: float = FEET) -> tuple[float, np.ndarray]:
     """The objective at offsets ``delta`` (B, N-1, J, 3) and its gradient (for tests)."""
-    p = _Problem(np.asarray(positions, np.float32), np.asarray(factors, np.float32), skeleton, smooth, bones, stay)
+    p = _Problem(np.asarray(positions, np.float32), np.asarray(factors, np.float32), skeleton, smooth, bones, stay,
+                 feet)
     return p(np.asarray(delta, np.float32))
 
 

@@ -76,15 +76,17 @@ def test_hand_written_gradient_matches_torch_autograd():
     import torch
 
     from keydance.follow import objective_and_gradient
+    from keydance.metrics import contact_labels
     from keydance.skeleton import get_skeleton
 
     sk = get_skeleton("melody")
     rng = np.random.default_rng(3)
     B, N, J = 2, 7, sk.num_joints
     x0 = np.cumsum(rng.normal(size=(B, N + 1, J, 3)), axis=1) * 3.0
+    x0[:, 2:5, sk.contact_indices] = x0[:, 2:3, sk.contact_indices]  # some planted feet
     target = rng.uniform(1, 5, size=(B, N, 5))
     delta = rng.normal(size=(B, N - 1, J, 3))
-    kw = dict(smooth=0.7, bones=1.3, stay=0.05)
+    kw = dict(smooth=0.7, bones=1.3, stay=0.05, feet=0.9)
     loss, grad = objective_and_gradient(x0, target, sk, delta, **kw)
 
     X0, T = torch.tensor(x0), torch.tensor(target)
@@ -99,7 +101,10 @@ def test_hand_written_gradient_matches_torch_autograd():
     b = torch.tensor(sk.bones)
     bone = lambda y: (y[:, :, b[:, 0]] - y[:, :, b[:, 1]]).norm(dim=-1)  # noqa: E731
     acc = d[:, 2:] - 2 * d[:, 1:-1] + d[:, :-2]
-    ref = (((f - T) ** 2).mean() + kw["bones"] * ((bone(x) - bone(X0)) ** 2).mean()
+    planted = torch.tensor(contact_labels(x0, sk)[:, 1:])
+    assert planted.sum() > 0
+    fv = v[:, :, sk.contact_indices][..., [0, 2]]
+    ref = (kw["feet"] * (planted * (fv * fv).sum(-1)).sum() / planted.numel() + ((f - T) ** 2).mean() + kw["bones"] * ((bone(x) - bone(X0)) ** 2).mean()
            + kw["smooth"] * (acc * acc).sum(-1).mean() + kw["stay"] * ((D * mov) ** 2).sum(-1).mean())
     ref.backward()
     expected = (D.grad * mov).numpy()

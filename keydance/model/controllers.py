@@ -34,11 +34,14 @@ class Attention(nn.Module):
         self.kv = nn.Linear(d_model, 2 * d_model)
         self.proj = nn.Linear(d_model, d_model)
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, memory: torch.Tensor | None = None, kv: torch.Tensor | None = None) -> torch.Tensor:
+        """Attend from x (B, Lq, D) to memory (B, Lk, D), or to its projection ``kv``
+        (B, Lk, 2D) = ``self.kv(memory)`` computed beforehand."""
         B, Lq, D = x.shape
         h = self.heads
         q = self.q(x).reshape(B, Lq, h, D // h).transpose(1, 2)  # (B, h, Lq, hd)
-        k, v = self.kv(memory).reshape(B, memory.shape[1], 2, h, D // h).permute(2, 0, 3, 1, 4)
+        kv = self.kv(memory) if kv is None else kv
+        k, v = kv.reshape(B, kv.shape[1], 2, h, D // h).permute(2, 0, 3, 1, 4)
         att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(D // h), dim=-1)  # (B, h, Lq, Lk)
         return self.proj((att @ v).transpose(1, 2).reshape(B, Lq, D))
 
@@ -55,10 +58,14 @@ class Block(nn.Module):
         self.ff = nn.Sequential(nn.Linear(d_model, ff), nn.ReLU(), nn.Linear(ff, d_model))
         self.norm3 = nn.LayerNorm(d_model)
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor | None = None) -> torch.Tensor:
-        x = self.norm1(x + self.self_att(x, x))
+    def forward(self, x: torch.Tensor, memory_kv: torch.Tensor | None = None, only: int | None = None) -> torch.Tensor:
+        """memory_kv: the cross-attention's key/value projection of the encoder memory.
+        only: compute the output of that token alone (B, 1, D); every token's output depends on
+        the others only through attention keys and values, so this is the same number."""
+        q = x if only is None else x[:, only:only + 1]
+        x = self.norm1(q + self.self_att(q, x))
         if self.cross_att is not None:
-            x = self.norm2(x + self.cross_att(x, memory))
+            x = self.norm2(x + self.cross_att(x, kv=memory_kv))
         return self.norm3(x + self.ff(x))
 
 
@@ -67,7 +74,9 @@ class TransformerController(nn.Module):
     encoder: the encoder-to-decoder skip connections), final linear on the centre token.
 
     The encoder half sees only given controls, so ``encode`` runs once for every time step of
-    a transition before the recurrent loop; ``decode`` runs per step.
+    a transition before the recurrent loop, together with each decoder layer's key/value
+    projection of it (the same maths as projecting inside every step, in one batched call);
+    ``decode`` runs per step.
     """
 
     def __init__(self, in_dim: int, window: int, d_model: int, heads: int, ff: int, layers: int, out: int):
@@ -81,19 +90,22 @@ class TransformerController(nn.Module):
         self.out = nn.Linear(d_model, out)
 
     def encode(self, target: torch.Tensor) -> torch.Tensor:
-        """(B, N, u, in) target windows of every step -> (B, N, u, d) memory."""
+        """(B, N, u, in) target windows of every step -> (B, N, layers, u, 2d): each decoder
+        layer's key/value projection of the encoder memory."""
         B, N, u, _ = target.shape
         x = self.embed_target(target).reshape(B * N, u, -1) + self.pe
         for layer in self.encoder:
             x = layer(x)
-        return x.reshape(B, N, u, -1)
+        memory = x.reshape(B, N, u, -1)
+        return torch.stack([layer.cross_att.kv(memory) for layer in self.decoder], 2)
 
     def decode(self, mixture: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        """(B, u, in) mixture window, (B, u, d) memory of this step -> (B, out)."""
+        """(B, u, in) mixture window, (B, layers, u, 2d) ``encode`` output of this step -> (B, out)."""
         y = self.embed_mixture(mixture) + self.pe
-        for layer in self.decoder:
-            y = layer(y, memory)
-        return self.out(y[:, self.window // 2])
+        last = len(self.decoder) - 1
+        for i, layer in enumerate(self.decoder):
+            y = layer(y, memory[:, i], only=self.window // 2 if i == last else None)
+        return self.out(y[:, -1] if self.decoder else y[:, self.window // 2])
 
 
 class FCController(nn.Module):
