@@ -131,7 +131,11 @@ def _evaluate(args) -> None:
             from keydance.baselines.rmi import predict_fn_from_checkpoint
 
             fn, s = predict_fn_from_checkpoint(ck)
-            methods[f"RMI ({label})"] = fn
+            methods[f"RMI ({label})"] = fn  # the baseline as published
+            if args.follow == "both":
+                from keydance.follow import following
+
+                methods[f"RMI ({label}) + follow"] = following(fn, s)
         else:
             net, _, s = build_model(ck)
             if args.follow in ("off", "both"):
@@ -218,7 +222,8 @@ def register(sub) -> None:
                    help="test: only the clips the checkpoint held out (default); all: every clip given")
     e.add_argument("--stride", type=int, default=25)
     e.add_argument("--follow", choices=("on", "off", "both"), default="on",
-                   help="model rows with the velocity-factor following step, without it, or both")
+                   help="keydance rows with the velocity-factor following step, without it, or both "
+                        "(both also adds RMI + follow rows; RMI alone is always the published method)")
     e.add_argument("--out", metavar="DIR")
     e.set_defaults(func=_evaluate)
 

@@ -16,12 +16,13 @@ k1+1..k2-1 (the keyframes and the root stay where they are) to minimise
 with Adam for a fixed number of steps. "Planted" is the features' contact rule applied to the
 network's motion. The weights were chosen with ``benchmarks/bench_follow.py`` (shipped melody
 model, four held-out clips): smooth = 0.5 keeps the mean joint acceleration at the ground
-truth's level (ratio 0.94 to 1.03 over N = 10..150; the network alone is at 0.52 to 1.08, i.e.
-too still on long transitions) while taking AVF from 0.09-0.31 to about 0.9; feet = 4 takes the
-skating of the motion's own planted feet from 0.81 to 0.43 cm/frame at no cost in factors or
-LRP; 60 steps at lr 1 cm reach what 150 steps at 0.5 do within 0.1 cm/frame. Its effect on LRP
-is small and mixed (better at N = 10, a little worse at N = 150): the README shows both the
-network-only and the followed rows of every model.
+truth's level (ratio 0.95 to 1.03 over N = 10..150; the network alone is at 0.52 to 1.08, i.e.
+too still on long transitions) while taking AVF from 0.09-0.31 to 0.89-0.92; feet = 4 takes the
+skating of the motion's own planted feet from 0.82 to 0.42 cm/frame at N = 50 (0.81 with
+feet = 0) at no cost in factors or LRP; 60 steps at lr 1 cm come within 0.1 cm/frame of what
+150 steps at lr 0.5 reach. Its effect on LRP is small and mixed (28.4 -> 24.6 cm at N = 10,
+67.9 -> 68.6 at N = 50, 89.0 -> 91.4 at N = 150): the README shows the network-only and the
+followed rows of every model.
 """
 
 from __future__ import annotations

@@ -83,3 +83,45 @@ def test_bad_requests_are_one_line_errors(tmp_path):
         assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
         assert where in lines[0], (where, lines[0])
         assert not (tmp_path / "o.npz").exists()
+
+
+@needs_data
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped checkpoint")
+def test_follow_switch_through_inbetween(tmp_path):
+    """The default model output follows the clip's velocity factors more closely than
+    --no-follow does, and interpolation+follow more closely than interpolation; keys stay exact."""
+    from keydance.io import load_motion
+    from keydance.metrics import velocity_factors_of
+
+    clip = MELODY / "DANCE_W_11"
+    motion = load_motion(clip)
+    starts, N = [0, 50, 100, 150], 40
+    req = tmp_path / "req.jsonl"
+    _write_requests(req, clip, starts, N)
+    gt = motion.positions[np.asarray(starts)[:, None] + np.arange(N + 1)]
+    target = velocity_factors_of(gt, motion.skeleton)
+    dev = {}
+    for name, args in {"model": ["--checkpoint", SHIPPED], "model-raw": ["--checkpoint", SHIPPED, "--no-follow"],
+                       "interp": ["--method", "interpolation"],
+                       "interp-follow": ["--method", "interpolation+follow"]}.items():
+        out = tmp_path / f"{name}.npz"
+        r = run_cli("inbetween", *args, "--requests", req, "--out", out)
+        assert r.returncode == 0, r.stderr
+        with np.load(out) as z:
+            pred = np.stack([z[f"positions_{i}"] for i in range(len(starts))])
+        np.testing.assert_allclose(pred[:, [0, -1]], gt[:, [0, -1]], atol=1e-6)
+        dev[name] = np.abs(velocity_factors_of(pred, motion.skeleton) - target).mean()
+    assert dev["model"] < 0.7 * dev["model-raw"], dev
+    assert dev["interp-follow"] < 0.7 * dev["interp"], dev
+
+
+@needs_data
+def test_evaluate_follow_both_gives_both_rows(tmp_path):
+    from conftest import CYPRUS_23 as C
+
+    r = run_cli("evaluate", "--methods", "interpolation", "interpolation+follow", "--lengths", "10",
+                "--data", C / "Sophie_Sad.bvh", "--split", "all", "--out", tmp_path / "ev")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "ev" / "results.json").read_text())["results"]
+    assert set(res) == {"Interpolation", "Interpolation + follow"}
+    assert res["Interpolation + follow"]["lengths"]["10"]["g_v"] < res["Interpolation"]["lengths"]["10"]["g_v"]
