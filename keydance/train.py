@@ -180,6 +180,13 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     test_clips = load_clips(cache, index, split="test")
     if not train_clips:
         raise KeydanceError("no training clips in the data", cache)
+    if tc.tempo:
+        from dataclasses import replace
+
+        from keydance.windows import retime_features
+
+        train_clips = train_clips + [replace(c, name=f"{c.name}@x{s:g}", features=retime_features(c.features, skel, s))
+                                     for s in tc.tempo for c in train_clips]
     sampler = WindowSampler(train_clips, skel, mirror=tc.mirror)
     if sampler.lengths.max() < tc.min_len_start + 2:
         raise KeydanceError("every training clip is shorter than the shortest transition", cache)

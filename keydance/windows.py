@@ -10,9 +10,23 @@ import numpy as np
 import torch
 
 from keydance.data import Clip
+from keydance.errors import KeydanceError
 from keydance.features import Features, compute_features, positions_from_features
 from keydance.rotations import rotate_y
 from keydance.skeleton import Skeleton
+
+
+def retime_features(f: Features, skeleton: Skeleton, speed: float) -> Features:
+    """The clip played ``speed`` times as fast (tempo augmentation): global positions resampled
+    by linear interpolation at frame times 0, speed, 2 speed, ..., features recomputed (so
+    velocities and velocity factors scale with the tempo)."""
+    if not speed > 0:
+        raise KeydanceError(f"train.tempo values must be positive, got {speed}")
+    pos = positions_from_features(f.root_position, f.facing_angle, f.local_positions, skeleton.root_index)
+    t = np.arange(0.0, f.num_frames - 1 + 1e-9, speed)
+    i0 = np.minimum(np.floor(t).astype(int), f.num_frames - 2)
+    a = (t - i0)[:, None, None]
+    return compute_features((1 - a) * pos[i0] + a * pos[i0 + 1], skeleton)
 
 
 def mirror_features(f: Features, skeleton: Skeleton) -> Features:

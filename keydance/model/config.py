@@ -69,6 +69,7 @@ class TrainConfig:
     ss_decay: float = 0.9  # scheduled sampling: beta = ss_decay ** epoch
     ss_min: float = 0.0
     mirror: bool = True
+    tempo: tuple[float, ...] = ()  # extra copies of every training clip played this much faster
     val_lengths: tuple[int, ...] = (10, 30, 50)
     val_stride: int = 25
     val_max_windows: int = 256
