@@ -1,15 +1,23 @@
 #!/usr/bin/env bash
 # The README's comparison (Tables 2-4 rebuilt for the melody data): every row of
 # benchmarks/train_table.sh plus the shipped model and the interpolation baselines, each
-# keydance model with and without the velocity-factor following step, on the melody test split.
+# keydance model with and without the velocity-factor following step (RMI as published and
+# with the step), on the melody test split. Two `keydance evaluate` runs in parallel (one
+# thread each), merged by benchmarks/merge_eval.py into OUT_DIR/results.md.
 #   bash benchmarks/eval_table.sh [RUNS_DIR] [OUT_DIR]
 set -euo pipefail
 runs=${1:-runs/table}
 out=${2:-docs/eval-table}
 py=${PYTHON:-.venv/bin/python}
-cks=(checkpoints/melody.pt)
-for name in whole one_lstm condition_fc one_decoder no_vfac no_key_loss rmi; do
-  cks+=("$runs/$name/checkpoint-last.pt")
-done
-$py -m keydance evaluate --checkpoint "${cks[@]}" --methods interpolation interpolation+follow model \
-  --follow both --data ../shared/data/melody --out "$out"
+data=../shared/data/melody
+mkdir -p "$out"
+ev() { OMP_NUM_THREADS=1 $py -m keydance evaluate --follow both --data "$data" "$@"; }
+ev --methods interpolation interpolation+follow model --checkpoint checkpoints/melody.pt \
+  "$runs"/{whole,one_lstm,condition_fc}/checkpoint-last.pt --out "$out/part-a" > "$runs/eval-a.log" 2>&1 &
+a=$!
+ev --methods model --checkpoint "$runs"/{one_decoder,no_vfac,no_key_loss,rmi}/checkpoint-last.pt \
+  --out "$out/part-b" > "$runs/eval-b.log" 2>&1 &
+b=$!
+wait $a
+wait $b
+$py benchmarks/merge_eval.py "$out" "$out/part-a" "$out/part-b"
