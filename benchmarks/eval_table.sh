@@ -16,6 +16,7 @@ ev --methods interpolation interpolation+follow model --checkpoint checkpoints/m
   "$runs"/{whole,one_lstm,condition_fc}/checkpoint-last.pt --out "$out/part-a" > "$runs/eval-a.log" 2>&1 &
 a=$!
 ev --methods model --checkpoint "$runs"/{one_decoder,no_vfac,no_key_loss,rmi}/checkpoint-last.pt \
+  "$runs"/rmi_1056/checkpoint-best.pt \
   --out "$out/part-b" > "$runs/eval-b.log" 2>&1 &
 b=$!
 wait $a

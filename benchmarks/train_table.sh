@@ -3,18 +3,22 @@
 # the cpu preset, 4 batches of 64 per curriculum epoch (264 steps, a quarter of the shipped
 # melody model's 1,056), the interpolation prior on, seed 0, no validation during training (each
 # row is its checkpoint-last.pt, so no run picks its best step on the test clips). Two runs at a
-# time, one thread each.
+# time, one thread each. rmi_1056 is RMI at the shipped model's own budget and recipe instead.
 #   bash benchmarks/train_table.sh [CACHE_OR_DATA] [RUNS_DIR]
 set -euo pipefail
 data=${1:-cache/melody}
 runs=${2:-runs/table}
 py=${PYTHON:-.venv/bin/python}
 mkdir -p "$runs"
-jobs=(whole one_lstm condition_fc one_decoder no_vfac no_key_loss rmi)
+jobs=(whole one_lstm condition_fc one_decoder no_vfac no_key_loss rmi rmi_1056)
 resume_flag() { [ -f "$1/checkpoint-last.pt" ] && echo --resume || true; }
 run_one() {
   name=$1
-  if [ "$name" = rmi ]; then
+  if [ "$name" = rmi_1056 ]; then
+    # RMI at the shipped melody model's budget and recipe (1,056 steps, validation, best step).
+    $py -m keydance.baselines.rmi train --preset cpu --config configs/melody-rmi.json \
+      --data "$data" --out "$runs/$name" --threads 1 --quiet $(resume_flag "$runs/$name")
+  elif [ "$name" = rmi ]; then
     $py -m keydance.baselines.rmi train --preset cpu --config configs/table-rmi.json \
       --data "$data" --out "$runs/$name" --threads 1 --quiet $(resume_flag "$runs/$name")
   elif [ "$name" = whole ]; then
