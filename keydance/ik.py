@@ -354,6 +354,17 @@ def foot_lock(positions: np.ndarray, contacts: np.ndarray, skeleton: Skeleton, k
         out[moved, knee] = new_knee
         for j in foot:
             out[moved, j] += shift
+        # Where both contact joints are held, the one that did not drive the foot is pulled the
+        # rest of the way to its own hold (weighted by its hold), so that a planted toe does not
+        # slide with a planted heel's shift; the foot's bones change by the gap between holds.
+        heel_j, toe_j = cj[cidx[0]], cj[cidx[1]]
+        heel_led = (w_heel >= w_toe)[:, None]
+        for j, own, other, w in ((toe_j, d_toe, d_heel, w_toe), (heel_j, d_heel, d_toe, w_heel)):
+            if j == ankle:
+                continue  # the IK target itself
+            extra = np.where(heel_led == (j == toe_j), w[:, None] * (own - other), 0.0)
+            out[:, j, 0] += extra[:, 0]
+            out[:, j, 2] += extra[:, 1]
     return out
 
 
