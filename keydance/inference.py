@@ -14,6 +14,7 @@ import torch
 
 from keydance.features import compute_features
 from keydance.follow import follow_factors
+from keydance.model import fast
 from keydance.rotations import rotate_y
 from keydance.skeleton import Skeleton
 from keydance.windows import canonical, to_torch
@@ -85,7 +86,10 @@ def generate(net, reqs: list[Request], skeleton: Skeleton, batch_size: int = 256
             chunk = ids[s:s + batch_size]
             world = request_arrays([reqs[i] for i in chunk], skeleton)
             arr = canonical(world)
-            pred = net(to_torch(arr, device))["positions"].double().cpu().numpy()  # (B, N, J, 3)
+            if len(chunk) <= fast.MAX_BATCH and str(device) == "cpu" and fast.supported(net):
+                pred = fast.rollout_for(net)(to_torch(arr, device)).astype(np.float64)  # (B, N, J, 3)
+            else:
+                pred = net(to_torch(arr, device))["positions"].double().cpu().numpy()
             o1 = world["facing"][:, 0]
             r1 = world["root"][:, 0].copy()
             r1[:, 1] = 0.0

@@ -145,6 +145,40 @@ class KeydanceNet(nn.Module):
         return torch.cat(parts, -1)
 
     # ----- the rollout -----
+    def prepare(self, batch: dict[str, torch.Tensor]) -> dict:
+        """The per-transition half of ``forward``: everything that does not depend on the
+        network's own output (controller encoders, target embedding, position code, the
+        interpolation prior), with the batch's tensors. Also used by ``keydance.model.fast``."""
+        cfg = self.cfg
+        local, root, facing = batch["local"], batch["root"], batch["facing"]
+        vfac = batch["vfac"]
+        B, N1 = root.shape[:2]
+        N = N1 - 1
+        dev = root.device
+        h = cfg.window // 2
+        steps = torch.arange(N, device=dev)
+        idx = (steps[:, None] + 1 + torch.arange(-h, h + 1, device=dev)[None]).clamp(0, N)  # (N, u)
+        centre = root[:, 1:]  # (B, N, 3) target root at t+1
+        traj_target = (root[:, idx] - centre[:, :, None]) / self.traj_std  # (B, N, u, 3)
+        ctx = dict(local=local, root=root, facing=facing, contacts=batch["contacts"], vel=batch["vel"], vfac=vfac,
+                   idx=idx, centre=centre, traj_memory=self.trajectory_controller.encode(traj_target))
+        ctx["vidx"] = vidx = idx.clamp(min=1)
+        if self.velocity_factor_controller is not None:
+            vf_target = (vfac[:, vidx] - self.vfac_mean) / self.vfac_std
+            ctx["vf_memory"] = self.velocity_factor_controller.encode(vf_target)
+        ctx["target_emb"] = self.target_controller(torch.cat([
+            ((local[:, N] - self.local_mean) / self.local_std).flatten(-2), root[:, N] / self.root_std,
+            torch.cos(facing[:, N])[:, None], torch.sin(facing[:, N])[:, None]], -1))
+        ctx["a"] = a = (steps + 1).float() / N
+        ctx["pos_code"] = self.position_encoder(torch.cat([centre / self.root_std, a[None, :, None].expand(B, N, 1)], -1))
+        if cfg.interp_prior:
+            # The pose plain interpolation would give at t+1: local positions lerped between the
+            # keys, facing along the shorter arc, root on the given trajectory.
+            ctx["interp"] = local[:, :1] + (local[:, N:N + 1] - local[:, :1]) * a[None, :, None, None]  # (B, N, J-1, 3)
+            turn = torch.remainder(facing[:, N] - facing[:, 0] + torch.pi, 2 * torch.pi) - torch.pi
+            ctx["interp_facing"] = facing[:, :1] + turn[:, None] * a[None]  # (B, N)
+        return ctx
+
     def forward(self, batch: dict[str, torch.Tensor], beta: float = 0.0,
                 generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """Generate frames k1+1..k2 of a batch of transitions.
@@ -158,33 +192,16 @@ class KeydanceNet(nn.Module):
         positions (global, canonical), vfac (from position differences).
         """
         cfg = self.cfg
-        local, root, facing = batch["local"], batch["root"], batch["facing"]
-        contacts, vel, vfac = batch["contacts"], batch["vel"], batch["vfac"]
+        ctx = self.prepare(batch)
+        local, root, facing = ctx["local"], ctx["root"], ctx["facing"]
+        contacts, vel, vfac = ctx["contacts"], ctx["vel"], ctx["vfac"]
+        idx, vidx, centre = ctx["idx"], ctx["vidx"], ctx["centre"]
+        traj_memory, vf_memory = ctx["traj_memory"], ctx.get("vf_memory")
+        target_emb, pos_code = ctx["target_emb"], ctx["pos_code"]
+        interp, interp_facing = ctx.get("interp"), ctx.get("interp_facing")
         B, N1 = root.shape[:2]
         N = N1 - 1
         dev = root.device
-        h = cfg.window // 2
-        steps = torch.arange(N, device=dev)
-        idx = (steps[:, None] + 1 + torch.arange(-h, h + 1, device=dev)[None]).clamp(0, N)  # (N, u)
-        centre = root[:, 1:]  # (B, N, 3) target root at t+1
-        traj_target = (root[:, idx] - centre[:, :, None]) / self.traj_std  # (B, N, u, 3)
-        traj_memory = self.trajectory_controller.encode(traj_target)
-        vidx = idx.clamp(min=1)
-        if self.velocity_factor_controller is not None:
-            vf_target = (vfac[:, vidx] - self.vfac_mean) / self.vfac_std
-            vf_memory = self.velocity_factor_controller.encode(vf_target)
-        target_emb = self.target_controller(torch.cat([
-            ((local[:, N] - self.local_mean) / self.local_std).flatten(-2), root[:, N] / self.root_std,
-            torch.cos(facing[:, N])[:, None], torch.sin(facing[:, N])[:, None]], -1))
-        a = (steps + 1).float() / N
-        pos_code = self.position_encoder(torch.cat([centre / self.root_std, a[None, :, None].expand(B, N, 1)], -1))
-        if cfg.interp_prior:
-            # The pose plain interpolation would give at t+1: local positions lerped between the
-            # keys, facing along the shorter arc, root on the given trajectory.
-            interp = local[:, :1] + (local[:, N:N + 1] - local[:, :1]) * a[None, :, None, None]  # (B, N, J-1, 3)
-            turn = torch.remainder(facing[:, N] - facing[:, 0] + torch.pi, 2 * torch.pi) - torch.pi
-            interp_facing = facing[:, :1] + turn[:, None] * a[None]  # (B, N)
-
         H = cfg.lstm_hidden
         h1 = c1 = root.new_zeros(B, H)
         h2 = c2 = root.new_zeros(B, H)
