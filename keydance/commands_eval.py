@@ -148,15 +148,9 @@ def _evaluate(args) -> None:
         if args.split == "test":
             stems = {_stem(n) for n, sp in (ck.get("split") or {}).items() if sp == "test"}
             test_stems = stems if test_stems is None else test_stems & stems
-    if "interpolation+follow" in args.methods:
-        from keydance.baselines.interpolation import predict
-        from keydance.follow import following
-
-        methods = {"Interpolation + follow": following(predict, skel), **methods}
-    if "interpolation" in args.methods:
-        from keydance.baselines.interpolation import predict
-
-        methods = {"Interpolation": predict, **methods}
+    for name, label in (("interpolation+follow", "Interpolation + follow"), ("interpolation", "Interpolation")):
+        if name in args.methods:
+            methods = {label: _method_fn(name, None)[0], **methods}
     if not methods:
         raise KeydanceError("nothing to evaluate: give --checkpoint and/or --methods interpolation")
     files = find_clips(args.data)

@@ -102,7 +102,6 @@ class _Problem:
         self.movable[skeleton.root_index] = 0.0
 
     def __call__(self, delta: np.ndarray, with_loss: bool = True) -> tuple[float, np.ndarray]:
-        B, n1, J, _ = self.x0.shape
         d = np.zeros_like(self.x0)
         d[:, 1:-1] = delta * self.movable
         x = self.x0 + d

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from keydance.features import positions_from_features
 from keydance.model.controllers import TransformerController
 
 
@@ -177,12 +178,6 @@ class NumpyRollout:
                                                          "vfac_std", "traj_std")}
         self.part_weights_t = _np(net.part_weights).T.copy()
 
-    def _to_global(self, local, root, facing):
-        c, s = np.cos(facing)[..., None], np.sin(facing)[..., None]
-        x, y, z = local[..., 0], local[..., 1], local[..., 2]
-        world = np.stack([c * x + s * z, y, -s * x + c * z], -1) + root[..., None, :]
-        return np.concatenate([world[..., :self.r, :], root[..., None, :], world[..., self.r:, :]], -2)
-
     def __call__(self, batch: dict[str, torch.Tensor]) -> np.ndarray:
         with torch.inference_mode():
             ctx = {k: (_np(v) if isinstance(v, torch.Tensor) and v.is_floating_point() else v)
@@ -198,7 +193,7 @@ class NumpyRollout:
         h2 = c2 = np.zeros((B, H), np.float32)
         cur_local, cur_root, cur_facing = local[:, 0], root[:, 0], facing[:, 0]
         cur_contacts, cur_vel = ctx["contacts"][:, 0], ctx["vel"][:, 0]
-        cur_global = self._to_global(cur_local, cur_root, cur_facing)
+        cur_global = positions_from_features(cur_root, cur_facing, cur_local, self.r)
         root_hist, vf_hist = [cur_root], [vfac[:, 0]]
         out = np.zeros((B, N, J, 3), np.float32)
         J1 = (J - 1) * 3
@@ -238,7 +233,7 @@ class NumpyRollout:
             cur_local = base_local + sy[:, :J1].reshape(B, J - 1, 3) * st["dlocal_std"]
             cur_vel = sy[:, J1:J1 + J * 3].reshape(B, J, 3) * st["vel_std"]
             cur_contacts = _sigmoid(sy[:, J1 + J * 3:])
-            nxt_global = self._to_global(cur_local, cur_root, cur_facing)
+            nxt_global = positions_from_features(cur_root, cur_facing, cur_local, self.r)
             out[:, i] = nxt_global
             root_hist.append(cur_root)
             speed = np.sqrt(((nxt_global - cur_global) ** 2).sum(-1) + 1e-8)

@@ -169,7 +169,7 @@ class KeydanceNet(nn.Module):
         ctx["target_emb"] = self.target_controller(torch.cat([
             ((local[:, N] - self.local_mean) / self.local_std).flatten(-2), root[:, N] / self.root_std,
             torch.cos(facing[:, N])[:, None], torch.sin(facing[:, N])[:, None]], -1))
-        ctx["a"] = a = (steps + 1).float() / N
+        a = (steps + 1).float() / N
         ctx["pos_code"] = self.position_encoder(torch.cat([centre / self.root_std, a[None, :, None].expand(B, N, 1)], -1))
         if cfg.interp_prior:
             # The pose plain interpolation would give at t+1: local positions lerped between the
