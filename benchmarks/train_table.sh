@@ -10,6 +10,10 @@ data=${1:-cache/melody}
 runs=${2:-runs/table}
 py=${PYTHON:-.venv/bin/python}
 mkdir -p "$runs"
+if [ -z "${1:-}" ]; then
+  # One prepared cache (features, the seeded split, statistics) for every run; reused if there.
+  $py -m keydance prepare ../shared/data/melody -o "$data"
+fi
 jobs=(whole one_lstm condition_fc one_decoder no_vfac no_key_loss rmi rmi_1056)
 resume_flag() { [ -f "$1/checkpoint-last.pt" ] && echo --resume || true; }
 run_one() {
