@@ -64,9 +64,9 @@ def _prepare(args) -> None:
     from keydance.data import prepare
 
     index = prepare(args.data, args.output, skeleton=args.skeleton, test_fraction=args.test_fraction,
-                    seed=args.seed, progress=not args.quiet)
-    n_train = sum(c["split"] == "train" for c in index["clips"])
-    print(f"{len(index['clips'])} clips ({n_train} train, {len(index['clips']) - n_train} test, "
+                    val_fraction=args.val_fraction, seed=args.seed, progress=not args.quiet)
+    n = {s: sum(c["split"] == s for c in index["clips"]) for s in ("train", "val", "test")}
+    print(f"{len(index['clips'])} clips ({n['train']} train, {n['val']} validation, {n['test']} test, "
           f"{index['_reused']} reused) -> {args.output}")
 
 
@@ -99,7 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("data", nargs="+")
     pr.add_argument("-o", "--output", required=True, metavar="CACHE")
     pr.add_argument("--skeleton")
-    pr.add_argument("--test-fraction", type=float, default=0.2)
+    pr.add_argument("--test-fraction", type=float, default=0.2, help="share of clips held out for testing")
+    pr.add_argument("--val-fraction", type=float, default=0.1,
+                    help="share of clips for validation (checkpoint choice, early stopping, tuning)")
     pr.add_argument("--seed", type=int, default=0)
     pr.add_argument("--quiet", action="store_true")
     pr.set_defaults(func=_prepare)

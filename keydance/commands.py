@@ -12,6 +12,10 @@ def _train(args) -> None:
     from keydance.train import train
 
     torch.set_num_threads(args.threads) if args.threads else None
+    if args.reference_step:
+        from keydance.model import use_reference_step
+
+        use_reference_step()
     cfg = build_config(args.preset, args.config, args.ablation, args.seed)
     summary = train(cfg, args.data, args.out, max_steps=args.max_steps, resume=args.resume,
                     device=args.device, progress=not args.quiet, skeleton=args.skeleton)
@@ -43,6 +47,9 @@ def register(sub) -> None:
     t.add_argument("--skeleton")
     t.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
     t.add_argument("--quiet", action="store_true")
+    t.add_argument("--reference-step", action="store_true",
+                   help="the plain per-frame slicing and written-out attention (same numbers, slower; "
+                        "the baseline of benchmarks/bench_convergence.py)")
     t.set_defaults(func=_train)
 
     p = sub.add_parser("plot-training", help="draw a run's loss and validation curves to a PNG")

@@ -64,14 +64,25 @@ def _clip_name(path: Path, taken: set[str]) -> str:
     return f"{stem}-{hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:6]}"
 
 
-def split_clips(names: list[str], test_fraction: float, seed: int) -> dict[str, str]:
-    """Seeded split by clip: name -> 'train' | 'test' (at least one of each when possible)."""
+def split_clips(names: list[str], test_fraction: float, seed: int, val_fraction: float = 0.0) -> dict[str, str]:
+    """Seeded split by clip: name -> 'train' | 'val' | 'test'.
+
+    The test clips are the first of one seeded shuffle and the validation clips the next, so
+    adding a validation share leaves the test clips as they were. At least one clip stays in
+    training, and a non-zero share gets at least one clip where there are enough.
+    """
     order = sorted(names)
     random.Random(seed).shuffle(order)
-    n_test = int(round(len(order) * test_fraction))
-    if len(order) >= 2:
-        n_test = min(max(n_test, 1 if test_fraction > 0 else 0), len(order) - 1)
-    return {n: ("test" if i < n_test else "train") for i, n in enumerate(order)}
+
+    def share(fraction: float, available: int) -> int:
+        n = int(round(len(order) * fraction))
+        if fraction > 0 and available >= 2:
+            n = max(n, 1)
+        return min(n, max(available - 1, 0))
+
+    n_test = share(test_fraction, len(order))
+    n_val = share(val_fraction, len(order) - n_test)
+    return {n: ("test" if i < n_test else "val" if i < n_test + n_val else "train") for i, n in enumerate(order)}
 
 
 @dataclass
@@ -110,7 +121,7 @@ def bone_lengths(positions: np.ndarray, skeleton: Skeleton) -> np.ndarray:
 
 
 def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: str | None = None,
-            test_fraction: float = 0.2, seed: int = 0, progress: bool = True) -> dict:
+            test_fraction: float = 0.2, seed: int = 0, progress: bool = True, val_fraction: float = 0.1) -> dict:
     """Features for every clip under ``paths`` into ``cache``; returns the index."""
     from keydance.io import load_motion, require_skeleton
     from keydance.skeleton import get_skeleton
@@ -162,11 +173,11 @@ def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: 
     from keydance.skeleton import get_skeleton as _get
 
     skel = skel_obj or _get(skel_names[0])
-    split = split_clips([e["name"] for e in entries], test_fraction, seed)
+    split = split_clips([e["name"] for e in entries], test_fraction, seed, val_fraction)
     for e in entries:
         e["split"] = split[e["name"]]
     index = dict(feature_version=FEATURE_VERSION, skeleton=skel.to_dict(), seed=seed,
-                 test_fraction=test_fraction, clips=entries)
+                 test_fraction=test_fraction, val_fraction=val_fraction, clips=entries)
     clips = load_clips(cache, index, split="train") or load_clips(cache, index)
     index["stats"] = _stats(clips)
     with atomic_write(cache / INDEX, "w") as fh:

@@ -56,16 +56,32 @@ class Curriculum:
     """min_len and max_len start at 5; max_len +1 per epoch, min_len +4 every 5 epochs."""
 
     def __init__(self, cfg):
+        if cfg.lr_schedule not in ("constant", "cosine"):
+            raise KeydanceError(f"train.lr_schedule must be constant or cosine, not {cfg.lr_schedule!r}")
         self.cfg = cfg
 
     def lengths(self, epoch: int) -> tuple[int, int]:
         c = self.cfg
+        if c.steps:  # a step budget: the lengths stay at the curriculum's last ones
+            epoch = min(epoch, (c.max_len_stop - c.max_len_start) // max(c.max_len_growth, 1))
         max_len = c.max_len_start + c.max_len_growth * epoch
         min_len = min(c.min_len_start + c.min_len_growth * (epoch // c.min_len_every), max_len)
         return min_len, max_len
 
-    def done(self, epoch: int) -> bool:
+    def done(self, epoch: int, step: int = 0) -> bool:
+        if self.cfg.steps:
+            return step >= self.cfg.steps
         return self.lengths(epoch)[1] > self.cfg.max_len_stop
+
+    def lr(self, step: int) -> float:
+        """Learning rate of step ``step`` (0-based): warm-up, then constant or cosine."""
+        c = self.cfg
+        if c.warmup_steps and step < c.warmup_steps:
+            return c.lr * (step + 1) / c.warmup_steps
+        if c.lr_schedule == "constant" or not c.steps:
+            return c.lr
+        t = min(1.0, (step - c.warmup_steps) / max(c.steps - c.warmup_steps, 1))
+        return c.lr * (c.lr_final + (1 - c.lr_final) * 0.5 * (1 + math.cos(math.pi * t)))
 
     def beta(self, epoch: int) -> float:
         return max(self.cfg.ss_min, self.cfg.ss_decay ** epoch)
@@ -149,8 +165,10 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
             torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
     dev = torch.device(device if device != "cuda" else f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")
     run = Path(out)
+    lock = None
     if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
+        lock = hold_run_lock(run)
         for stale in run.glob(".checkpoint-*.pt.*.tmp"):  # half-written by a killed run
             stale.unlink(missing_ok=True)
     last_path, best_path = run / "checkpoint-last.pt", run / "checkpoint-best.pt"
@@ -177,7 +195,9 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     index = read_index(cache)
     skel = Skeleton.from_dict(index["skeleton"])
     train_clips = load_clips(cache, index, split="train")
-    test_clips = load_clips(cache, index, split="test")
+    val_clips = load_clips(cache, index, split="val")  # never the test clips
+    if not val_clips and rank == 0:
+        log.warning("the data has no validation clips (prepare --val-fraction); training without validation")
     if not train_clips:
         raise KeydanceError("no training clips in the data", cache)
     if tc.tempo:
@@ -216,8 +236,8 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     cur = Curriculum(tc)
     per_epoch = tc.batches_per_epoch or max(1, sampler.num_windows(cur.lengths(epoch)[1], tc.window_stride)
                                             // (tc.batch_size * world))
-    val_windows = validation_windows(test_clips, tc.val_lengths, tc.val_stride, tc.val_max_windows) if rank == 0 else {}
-    test_features = [c.features for c in test_clips]
+    val_windows = validation_windows(val_clips, tc.val_lengths, tc.val_stride, tc.val_max_windows) if rank == 0 else {}
+    val_features = [c.features for c in val_clips]
     metrics_log = run / "metrics.jsonl"
     if rank == 0:
         with atomic_write(run / "config.json", "w") as fh:
@@ -259,7 +279,7 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
         bar = tqdm(total=max_steps, initial=step, desc=method.name, unit="step", dynamic_ncols=True)
     model.train()
     frames_done, t_rate = 0, time.time()
-    while not cur.done(epoch) and (max_steps is None or step < max_steps):
+    while not cur.done(epoch, step) and (max_steps is None or step < max_steps):
         min_len, max_len = cur.lengths(epoch)
         rng = np.random.default_rng([tc.seed, rank, step])
         length = int(rng.integers(min_len, max_len + 1))
@@ -275,6 +295,8 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
                 raise KeydanceError(f"training stopped: loss term {name!r} is not finite at step {step + 1}; "
                                     f"the last good checkpoint is kept", last_path)
         opt.zero_grad(set_to_none=True)
+        for group in opt.param_groups:
+            group["lr"] = cur.lr(step)
         losses["total"].backward()
         if tc.grad_clip:
             torch.nn.utils.clip_grad_norm_(net.parameters(), tc.grad_clip)
@@ -292,12 +314,15 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
                 bar.set_postfix(loss=f"{float(losses['total']):.3f}", ep=epoch, len=length, fps=f"{rate:.0f}")
         if bar is not None:
             bar.update(1)
-        if batch_in_epoch >= per_epoch:
-            val = validate(net, skel, test_features, val_windows, dev) if rank == 0 and val_windows else None
+        epoch_end = batch_in_epoch >= per_epoch
+        if epoch_end:
             epoch += 1
             batch_in_epoch = 0
+        if (step % tc.val_every == 0) if tc.val_every else epoch_end:
+            val = validate(net, skel, val_features, val_windows, dev) if rank == 0 and val_windows else None
             if val is not None:
-                log_line(dict(step=step, epoch=epoch - 1, validation={str(k): v for k, v in val.items()}))
+                log_line(dict(step=step, epoch=epoch - int(epoch_end), wall_s=round(wall + time.time() - t0, 1),
+                              validation={str(k): v for k, v in val.items()}))
             if rank == 0:
                 improved = val is not None and val["mean_LRP"] < best
                 best = val["mean_LRP"] if improved else best
@@ -317,7 +342,31 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
 
         dist.barrier()
         dist.destroy_process_group()
+    if lock is not None:
+        lock.close()
     return dict(step=step, epoch=epoch, best_val=best, run=str(run))
+
+
+def hold_run_lock(run: Path):
+    """Hold RUN/.lock for as long as this process lives (an fcntl lock, so a killed run leaves
+    nothing that blocks the next); a second run on the same folder stops at once, naming the
+    process that holds it. Returns the open lock file (keep it referenced)."""
+    import fcntl
+    import socket
+
+    fh = open(run / ".lock", "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        holder = fh.read().strip() or "another process"
+        fh.close()
+        raise KeydanceError(f"another training run holds this run folder ({holder}); wait for it or stop it", run) from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+    fh.flush()
+    return fh
 
 
 def _control_stats(index: dict) -> dict:

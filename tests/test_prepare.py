@@ -29,23 +29,23 @@ def _mtimes(cache):
 def test_prepare_split_stats_and_reuse(tmp_path):
     cache = tmp_path / "cache"
     line = _prepare(cache)
-    assert line.startswith("5 clips (4 train, 1 test, 0 reused)"), line
+    assert line.startswith("5 clips (3 train, 1 validation, 1 test, 0 reused)"), line
     index = json.loads((cache / "index.json").read_text())
-    assert index["seed"] == 0 and index["test_fraction"] == 0.2
+    assert index["seed"] == 0 and index["test_fraction"] == 0.2 and index["val_fraction"] == 0.1
     assert index["skeleton"]["name"] == "melody"
     clips = index["clips"]
     assert sorted(c["source"].split("/")[-1] for c in clips) == sorted(DANCES)
     assert len({c["name"] for c in clips}) == 5
     # the split is by clip, seeded, and the documented function reproduces it
     split = {c["name"]: c["split"] for c in clips}
-    assert sorted(split.values()) == ["test", "train", "train", "train", "train"]
-    assert split == split_clips(list(split), 0.2, 0)
+    assert sorted(split.values()) == ["test", "train", "train", "train", "val"]
+    assert split == split_clips(list(split), 0.2, 0, 0.1)
     for c in clips:
         assert (cache / c["file"]).is_file()
         assert c["fps"] == 25.0
     # statistics come from the training clips only
     train = load_clips(cache, split="train")
-    assert len(train) == 4 and len(load_clips(cache, split="test")) == 1
+    assert len(train) == 3 and len(load_clips(cache, split="test")) == len(load_clips(cache, split="val")) == 1
     stats = index["stats"]
     for key in ("velocity_factors", "root_position", "local_positions"):
         cat = np.concatenate([getattr(c.features, key) for c in train]).astype(np.float64)

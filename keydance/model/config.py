@@ -65,6 +65,12 @@ class TrainConfig:
     min_len_every: int = 5
     max_len_stop: int = 70  # training ends when max_len passes this
     batches_per_epoch: int = 0  # 0 = one pass over the training windows (the paper's epoch)
+    # 0 = train until the curriculum ends (the paper's); else exactly this many steps, the
+    # curriculum held at its last lengths once it has ended.
+    steps: int = 0
+    lr_schedule: str = "constant"  # or "cosine": lr down to lr * lr_final at `steps`
+    warmup_steps: int = 0  # linear warm-up from 0 to lr
+    lr_final: float = 0.05
     window_stride: int = 1  # start-frame stride when enumerating a paper epoch's windows
     ss_decay: float = 0.9  # scheduled sampling: beta = ss_decay ** epoch
     ss_min: float = 0.0
@@ -73,6 +79,7 @@ class TrainConfig:
     val_lengths: tuple[int, ...] = (10, 30, 50)
     val_stride: int = 25
     val_max_windows: int = 256
+    val_every: int = 0  # steps between validations; 0 = at the end of every epoch
     log_every: int = 10
     checkpoint_every: int = 50  # steps
     grad_clip: float = 1.0

@@ -2,10 +2,9 @@
 
 The layers are the standard post-norm Transformer ones (Vaswani et al.: multi-head attention,
 ReLU feed-forward, residual add and layer norm after each), written out here rather than taken
-from ``torch.nn.TransformerEncoderLayer``: on windows of u = 7 tokens the per-call overhead of
-torch's fused CPU attention kernel dominated (1.3 ms a call, 30% of a training step, measured
-with torch.profiler on the cpu preset); plain matmul attention does the same maths in a
-fraction of that.
+from ``torch.nn.TransformerEncoderLayer``, whose per-call overhead dominates on windows of
+u = 7 tokens; the attention itself is ``F.scaled_dot_product_attention`` (``Attention.fused``;
+the written-out softmax is kept as the reference path).
 """
 
 from __future__ import annotations
@@ -13,6 +12,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -27,6 +27,10 @@ def sinusoidal_encoding(length: int, dim: int) -> torch.Tensor:
 
 
 class Attention(nn.Module):
+    # True: torch's F.scaled_dot_product_attention; False: the same maths written out (the plain
+    # reference path, kept for the equivalence test and the convergence benchmark's baseline).
+    fused = True
+
     def __init__(self, d_model: int, heads: int):
         super().__init__()
         self.heads = heads
@@ -42,8 +46,12 @@ class Attention(nn.Module):
         q = self.q(x).reshape(B, Lq, h, D // h).transpose(1, 2)  # (B, h, Lq, hd)
         kv = self.kv(memory) if kv is None else kv
         k, v = kv.reshape(B, kv.shape[1], 2, h, D // h).permute(2, 0, 3, 1, 4)
-        att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(D // h), dim=-1)  # (B, h, Lq, Lk)
-        return self.proj((att @ v).transpose(1, 2).reshape(B, Lq, D))
+        if self.fused:
+            out = F.scaled_dot_product_attention(q, k, v)
+        else:
+            att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(D // h), dim=-1)  # (B, h, Lq, Lk)
+            out = att @ v
+        return self.proj(out.transpose(1, 2).reshape(B, Lq, D))
 
 
 class Block(nn.Module):

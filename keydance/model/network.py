@@ -71,7 +71,21 @@ def copy_stats(module: nn.Module, stats: dict, keys) -> None:
         buf.copy_(torch.as_tensor(np.asarray(stats[key]), dtype=torch.float32).reshape(buf.shape))
 
 
+class _Frames:
+    """``x[i]`` is ``x[:, i]``: the plain per-frame slicing of the reference path."""
+
+    def __init__(self, x: torch.Tensor):
+        self.x = x
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        return self.x[:, i]
+
+
 class KeydanceNet(nn.Module):
+    # True (the default): per-frame views made once before the loop; False: sliced every frame
+    # (the plain reference path; same numbers, see tests/test_train.py).
+    unbind_steps = True
+
     def __init__(self, cfg: ModelConfig, skeleton: Skeleton):
         super().__init__()
         self.cfg = cfg
@@ -203,6 +217,14 @@ class KeydanceNet(nn.Module):
         N = N1 - 1
         dev = root.device
         H = cfg.lstm_hidden
+        if self.unbind_steps:
+            # One view per frame, made once: slicing [:, i] inside the loop costs, in the
+            # backward, a zero-filled (B, N, ...) gradient per frame (quadratic in N).
+            traj_memory, pos_code = traj_memory.unbind(1), pos_code.unbind(1)
+            vf_memory = vf_memory.unbind(1) if vf_memory is not None else None
+        else:
+            traj_memory, pos_code = _Frames(traj_memory), _Frames(pos_code)
+            vf_memory = _Frames(vf_memory) if vf_memory is not None else None
         h1 = c1 = root.new_zeros(B, H)
         h2 = c2 = root.new_zeros(B, H)
         cur = dict(local=local[:, 0], root=root[:, 0], facing=facing[:, 0], contacts=contacts[:, 0], vel=vel[:, 0])
@@ -216,18 +238,18 @@ class KeydanceNet(nn.Module):
             feats = [self.state_encoder(state), self.velocity_encoder((cur["vel"] / self.vel_std).flatten(-2))]
             w = idx[i].tolist()
             mix = torch.stack([root_hist[j] if j <= i else root[:, j] for j in w], 1)
-            feats.append(self.trajectory_controller.decode((mix - centre[:, i, None]) / self.traj_std, traj_memory[:, i]))
+            feats.append(self.trajectory_controller.decode((mix - centre[:, i, None]) / self.traj_std, traj_memory[i]))
             if self.velocity_factor_controller is not None:
                 vmix = torch.stack([vf_hist[j] if j <= i else vfac[:, j] for j in vidx[i].tolist()], 1)
                 feats.append(self.velocity_factor_controller.decode((vmix - self.vfac_mean) / self.vfac_std,
-                                                                    vf_memory[:, i]))
+                                                                    vf_memory[i]))
             x = torch.cat(feats, -1)
             if self.lstm2 is None:
-                h1, c1 = self.lstm1(torch.cat([x, target_emb], -1) + pos_code[:, i], (h1, c1))
+                h1, c1 = self.lstm1(torch.cat([x, target_emb], -1) + pos_code[i], (h1, c1))
                 top = h1
             else:
                 h1, c1 = self.lstm1(x, (h1, c1))
-                h2, c2 = self.lstm2(torch.cat([h1, target_emb], -1) + pos_code[:, i], (h2, c2))
+                h2, c2 = self.lstm2(torch.cat([h1, target_emb], -1) + pos_code[i], (h2, c2))
                 top = h2
             if self.root_decoder is None:
                 y = self.state_decoder(top)

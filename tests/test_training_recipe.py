@@ -1,0 +1,167 @@
+"""Issue 10: honest splits, the fast training step, the learning-rate recipe, one run per folder."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import MELODY, needs_data, run_cli
+from keydance import train as train_mod
+from keydance.checkpoint import load_checkpoint
+from keydance.data import read_index, split_clips
+from keydance.losses import compute_losses
+from keydance.model import KeydanceNet, build_config, use_reference_step
+from keydance.model.config import ModelConfig, TrainConfig, _apply
+from keydance.skeleton import get_skeleton
+from test_train import TINY, _random_batch
+
+CLIPS = ("DANCE_C_4", "DANCE_W_1", "DANCE_R_2", "DANCE_W_2", "DANCE_W_3")
+
+
+@pytest.fixture(scope="module")
+def cache5(tmp_path_factory):
+    if not MELODY.is_dir():
+        pytest.skip("melody data not found")
+    out = tmp_path_factory.mktemp("cache") / "melody"
+    r = run_cli("prepare", *[MELODY / c for c in CLIPS], "-o", out, "--quiet", "--test-fraction", "0.2",
+                "--val-fraction", "0.2")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_split_keeps_the_test_clips_when_validation_is_added():
+    names = [f"clip{i:02d}" for i in range(42)]
+    old = split_clips(names, 0.2, seed=0)
+    new = split_clips(names, 0.2, seed=0, val_fraction=0.1)
+    assert {n for n, s in old.items() if s == "test"} == {n for n, s in new.items() if s == "test"}
+    counts = {s: sum(v == s for v in new.values()) for s in ("train", "val", "test")}
+    assert counts == {"train": 30, "val": 4, "test": 8}
+    assert split_clips(["a", "b", "c"], 0.34, 0, 0.1).values().__len__() == 3
+    assert sorted(split_clips(["a", "b", "c"], 0.34, 0, 0.1).values()) == ["test", "train", "val"]
+
+
+@needs_data
+def test_training_never_sees_the_test_clips(cache5, tmp_path, monkeypatch):
+    index = read_index(cache5)
+    split = {c["name"]: c["split"] for c in index["clips"]}
+    assert sorted(split.values()) == ["test", "train", "train", "train", "val"]
+    seen = {}
+    real_sampler, real_windows = train_mod.WindowSampler, train_mod.validation_windows
+
+    def sampler(clips, *a, **k):
+        seen["train"] = [c.name for c in clips]
+        return real_sampler(clips, *a, **k)
+
+    def windows(clips, *a, **k):
+        seen["val"] = [c.name for c in clips]
+        return real_windows(clips, *a, **k)
+
+    monkeypatch.setattr(train_mod, "WindowSampler", sampler)
+    monkeypatch.setattr(train_mod, "validation_windows", windows)
+    cfg = build_config("cpu")
+    _apply(cfg, TINY, "config")
+    train_mod.train(cfg, [str(cache5)], str(tmp_path / "run"), max_steps=2, progress=False)
+    assert sorted(seen["train"]) == sorted(n for n, s in split.items() if s == "train")
+    assert seen["val"] == [n for n, s in split.items() if s == "val"]
+    ck = load_checkpoint(tmp_path / "run" / "checkpoint-best.pt")
+    assert ck["split"] == split  # stored in every checkpoint
+    vals = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert any("validation" in v and v["wall_s"] >= 0 for v in vals)
+
+
+@pytest.mark.parametrize("cfg", [dict(), dict(one_lstm=True), dict(no_vfac=True), dict(condition_fc=True)])
+def test_fast_step_gives_the_plain_steps_loss_and_gradients(cfg):
+    skel = get_skeleton("melody")
+    mc = ModelConfig(enc_hidden=(32, 16), dec_hidden=(32, 16), lstm_hidden=16, tf_heads=2, tf_head_dim=8, tf_ff=16,
+                     ctrl_out=16, interp_prior=True, **cfg)
+    loss_cfg = build_config("cpu").loss
+    results = []
+    for reference in (True, False):
+        use_reference_step(reference)
+        try:
+            torch.manual_seed(0)
+            net = KeydanceNet(mc, skel)
+            batch = _random_batch(skel, 6, 17)
+            pred = net(batch, beta=0.5, generator=torch.Generator().manual_seed(3))
+            loss = compute_losses(pred, batch, net, loss_cfg, batch["bones"])["total"]
+            loss.backward()
+            results.append((float(loss), [p.grad.clone() for p in net.parameters()]))
+        finally:
+            use_reference_step(False)
+    (l_ref, g_ref), (l_fast, g_fast) = results
+    assert l_fast == pytest.approx(l_ref, rel=1e-5)
+    for a, b in zip(g_ref, g_fast):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_learning_rate_schedule():
+    c = TrainConfig(lr=2e-3, steps=100, lr_schedule="cosine", warmup_steps=10, lr_final=0.05)
+    cur = train_mod.Curriculum(c)
+    assert cur.lr(0) == pytest.approx(2e-4) and cur.lr(9) == pytest.approx(2e-3)
+    assert cur.lr(10) == pytest.approx(2e-3)
+    assert cur.lr(55) == pytest.approx(2e-3 * (0.05 + 0.95 * 0.5))
+    assert cur.lr(100) == pytest.approx(1e-4)
+    lrs = [cur.lr(s) for s in range(10, 101)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))
+    assert train_mod.Curriculum(TrainConfig()).lr(500) == 1e-4  # the paper's: constant
+    # a step budget holds the curriculum at its last lengths instead of stopping
+    assert cur.lengths(10_000) == cur.lengths(65) == (57, 70)
+    assert not cur.done(10_000, step=99) and cur.done(10_000, step=100)
+    with pytest.raises(Exception, match="lr_schedule"):
+        train_mod.Curriculum(TrainConfig(lr_schedule="linear"))
+
+
+@needs_data
+def test_cosine_recipe_resumes_exactly(cache5, tmp_path):
+    cfg = dict(TINY, train=dict(TINY["train"], steps=6, lr_schedule="cosine", warmup_steps=2, val_every=3,
+                                lr=3e-3))
+    path = tmp_path / "recipe.json"
+    path.write_text(json.dumps(cfg))
+    base = ("train", "--preset", "cpu", "--config", path, "--data", cache5, "--quiet", "--threads", "1")
+    assert run_cli(*base, "--out", tmp_path / "straight").returncode == 0
+    assert run_cli(*base, "--out", tmp_path / "split", "--max-steps", "4").returncode == 0
+    r = run_cli(*base, "--out", tmp_path / "split", "--resume")
+    assert r.returncode == 0, r.stderr
+    a = load_checkpoint(tmp_path / "straight" / "checkpoint-last.pt")
+    b = load_checkpoint(tmp_path / "split" / "checkpoint-last.pt")
+    assert a["step"] == b["step"] == 6
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+
+
+@needs_data
+def test_second_run_on_a_folder_stops_naming_the_holder(cache5, tmp_path, tiny_config_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    lock = train_mod.hold_run_lock(run)  # this process plays the first run
+    try:
+        r = run_cli("train", "--preset", "cpu", "--config", tiny_config_path, "--data", cache5, "--out", run,
+                    "--quiet", "--max-steps", "1")
+        assert r.returncode == 2
+        err = r.stderr.strip()
+        assert len(err.splitlines()) == 1 and "another training run" in err
+        import os
+
+        assert f"pid {os.getpid()}" in err
+    finally:
+        lock.close()
+    # The first run is gone (its lock file stays behind, unlocked): a new run and --resume go ahead.
+    assert (run / ".lock").is_file()
+    r = run_cli("train", "--preset", "cpu", "--config", tiny_config_path, "--data", cache5, "--out", run,
+                "--quiet", "--max-steps", "1")
+    assert r.returncode == 0, r.stderr
+    r = run_cli("train", "--preset", "cpu", "--config", tiny_config_path, "--data", cache5, "--out", run,
+                "--quiet", "--max-steps", "2", "--resume")
+    assert r.returncode == 0, r.stderr
+    assert load_checkpoint(run / "checkpoint-last.pt")["step"] == 2
+
+
+@pytest.fixture
+def tiny_config_path(tmp_path):
+    p = tmp_path / "tiny.json"
+    p.write_text(json.dumps(TINY))
+    return p
