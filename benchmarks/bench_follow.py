@@ -1,4 +1,4 @@
-"""How the velocity-factor following step (keydance.follow) trades factor accuracy against
+"""How the velocity-factor following step (keydance.synthesis.follow) trades factor accuracy against
 smoothness, on held-out melody clips with the shipped model.
 
     python benchmarks/bench_follow.py [--checkpoint checkpoints/melody.pt] [--per-clip 24]
@@ -24,16 +24,22 @@ REPO = Path(__file__).resolve().parents[1]
 CLIPS = ("DANCE_C_2", "DANCE_R_4", "DANCE_T_5", "DANCE_W_11")
 
 
-from keydance.follow import FEET, ITERATIONS, LEARNING_RATE, SMOOTH  # noqa: E402
+from keydance.synthesis.follow import FEET, ITERATIONS, LEARNING_RATE, SMOOTH  # noqa: E402
 
 
 def main() -> None:
     from keydance.checkpoint import build_model, load_checkpoint
-    from keydance.evaluate import window_starts
-    from keydance.follow import follow_factors
+    from keydance.evaluate.metrics import (
+        _skate,
+        concat,
+        contact_labels,
+        transition_metrics,
+        velocity_factors_of,
+    )
+    from keydance.evaluate.protocol import window_starts
     from keydance.inference import model_predict_fn
     from keydance.io import load_motion
-    from keydance.metrics import _skate, concat, contact_labels, transition_metrics, velocity_factors_of
+    from keydance.synthesis.follow import follow_factors
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default=str(REPO / "checkpoints" / "melody.pt"))

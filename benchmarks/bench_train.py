@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from keydance.data import load_clips, prepare
+from keydance.data.cache import load_clips, prepare
+from keydance.data.windows import WindowSampler, to_torch, window_stats
 from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, preset
 from keydance.skeleton import Skeleton
 from keydance.train import Curriculum
-from keydance.windows import WindowSampler, to_torch, window_stats
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -20,10 +20,10 @@ run_one() {
   name=$1
   if [ "$name" = rmi_1056 ]; then
     # RMI at the shipped melody model's budget and recipe (1,056 steps, validation, best step).
-    $py -m keydance.baselines.rmi train --preset cpu --config configs/melody-rmi.json \
+    $py -m keydance train --method rmi --preset cpu --config configs/melody-rmi.json \
       --data "$data" --out "$runs/$name" --threads 1 --quiet $(resume_flag "$runs/$name")
   elif [ "$name" = rmi ]; then
-    $py -m keydance.baselines.rmi train --preset cpu --config configs/table-rmi.json \
+    $py -m keydance train --method rmi --preset cpu --config configs/table-rmi.json \
       --data "$data" --out "$runs/$name" --threads 1 --quiet $(resume_flag "$runs/$name")
   elif [ "$name" = whole ]; then
     $py -m keydance train --preset cpu --config configs/table-prior.json \

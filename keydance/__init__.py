@@ -4,7 +4,7 @@ __version__ = "0.1.0"
 
 
 def synthesize(*args, **kwargs):
-    """See :func:`keydance.synthesize.synthesize` (imported lazily: it needs torch)."""
-    from keydance.synthesize import synthesize as _synthesize
+    """See :func:`keydance.synthesis.pipeline.synthesize` (imported lazily: it needs torch)."""
+    from keydance.synthesis.pipeline import synthesize as _synthesize
 
     return _synthesize(*args, **kwargs)

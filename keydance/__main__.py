@@ -1,5 +1,5 @@
 import sys
 
-from keydance.cli import main
+from keydance.cli.app import main
 
 sys.exit(main())

@@ -26,8 +26,9 @@ def run_demo(checkpoint: str | os.PathLike | None = None, out: str | os.PathLike
     velocity_factors.png into ``out``; returns the paths written."""
     from keydance.checkpoint import load_checkpoint
     from keydance.motion import Motion
+    from keydance.render.previews import write_previews
     from keydance.skeleton import Skeleton
-    from keydance.synthesize import DEFAULT_FPS, FALLBACK_FPS, summary_lines, synthesize, write_previews
+    from keydance.synthesis.pipeline import DEFAULT_FPS, FALLBACK_FPS, summary_lines, synthesize
 
     path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
     if checkpoint is None and not path.is_file():

@@ -1,6 +1,6 @@
 """Model inference on world-frame requests: keyframes and controls in, global positions out.
 
-Both ``keydance inbetween`` and ``keydance.synthesize`` go through ``generate``: it puts each
+Both ``keydance inbetween`` and ``keydance.synthesis.pipeline`` go through ``generate``: it puts each
 request into its canonical frame (``keydance.windows.canonical``), runs the network in batches
 of equal length, and maps the result back to the world.
 """
@@ -12,12 +12,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from keydance.data.windows import canonical, to_torch
 from keydance.features import compute_features
-from keydance.follow import follow_factors
-from keydance.model import fast
+from keydance.model import rollout
 from keydance.rotations import rotate_y
 from keydance.skeleton import Skeleton
-from keydance.windows import canonical, to_torch
+from keydance.synthesis.follow import follow_factors
 
 
 @dataclass
@@ -75,7 +75,7 @@ def generate(net, reqs: list[Request], skeleton: Skeleton, batch_size: int = 256
     """Generated global positions (N+1, J, 3) per request, frames k1..k2 (the keys exactly).
 
     follow: after the network, make the motion obey the requests' velocity factors
-    (``keydance.follow``); False gives the network's own motion (with the keyframe ramp)."""
+    (``keydance.synthesis.follow``); False gives the network's own motion (with the keyframe ramp)."""
     results: list[np.ndarray | None] = [None] * len(reqs)
     by_len: dict[int, list[int]] = {}
     for i, q in enumerate(reqs):
@@ -86,8 +86,8 @@ def generate(net, reqs: list[Request], skeleton: Skeleton, batch_size: int = 256
             chunk = ids[s:s + batch_size]
             world = request_arrays([reqs[i] for i in chunk], skeleton)
             arr = canonical(world)
-            if len(chunk) <= fast.MAX_BATCH and str(device) == "cpu" and fast.supported(net):
-                pred = fast.rollout_for(net)(to_torch(arr, device)).astype(np.float64)  # (B, N, J, 3)
+            if len(chunk) <= rollout.MAX_BATCH and str(device) == "cpu" and rollout.supported(net):
+                pred = rollout.rollout_for(net)(to_torch(arr, device)).astype(np.float64)  # (B, N, J, 3)
             else:
                 pred = net(to_torch(arr, device))["positions"].double().cpu().numpy()
             o1 = world["facing"][:, 0]

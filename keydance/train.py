@@ -22,13 +22,13 @@ import numpy as np
 import torch
 
 from keydance.checkpoint import load_checkpoint, save_checkpoint
-from keydance.data import load_clips, prepare, read_index
+from keydance.data.cache import load_clips, prepare, read_index
+from keydance.data.windows import WindowSampler, canonical, gather, to_torch, window_stats
 from keydance.errors import KeydanceError, atomic_write
 from keydance.features import FEATURE_VERSION
 from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, RunConfig
 from keydance.skeleton import Skeleton
-from keydance.windows import WindowSampler, canonical, gather, to_torch, window_stats
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +125,7 @@ def validation_windows(clips, lengths, stride: int, cap: int):
 
 @torch.no_grad()
 def validate(net: KeydanceNet, skeleton: Skeleton, features, windows: dict, device) -> dict:
-    from keydance.metrics import aggregate, transition_metrics
+    from keydance.evaluate.metrics import aggregate, transition_metrics
 
     net.eval()
     res = {}
@@ -203,7 +203,7 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     if tc.tempo:
         from dataclasses import replace
 
-        from keydance.windows import retime_features
+        from keydance.data.augment import retime_features
 
         train_clips = train_clips + [replace(c, name=f"{c.name}@x{s:g}", features=retime_features(c.features, skel, s))
                                      for s in tc.tempo for c in train_clips]

@@ -15,7 +15,6 @@ import os
 from pathlib import Path
 
 import pytest
-
 from conftest import CYPRUS_23, MELODY, needs_data, run_cli
 
 pytestmark = needs_data
@@ -235,7 +234,7 @@ def run_in_process(argv: list[str]) -> tuple[int, str]:
     import io
     import warnings
 
-    from keydance.cli import main
+    from keydance.cli.app import main
 
     err = io.StringIO()
     with (warnings.catch_warnings(), contextlib.redirect_stderr(err),

@@ -8,8 +8,8 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import CYPRUS_23, CYPRUS_RAW, FINGERS, MELODY, chain_bvh_text, needs_data, run_cli
 
-from conftest import (CYPRUS_23, CYPRUS_RAW, FINGERS, MELODY, chain_bvh_text, needs_data, run_cli)
 from keydance.io import load_motion
 
 # A user skeleton on ten of the Cyprus joint names (a subset, so it only wins when asked for or
@@ -243,7 +243,7 @@ def test_output_is_never_an_input(tmp_path):
 
 
 def test_io_and_features_never_import_torch():
-    code = ("import keydance.cli, keydance.io, keydance.features, keydance.data; import sys; "
+    code = ("import keydance.cli.app, keydance.io, keydance.features, keydance.data.cache; import sys; "
             "assert 'torch' not in sys.modules")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
@@ -253,7 +253,7 @@ def test_convert_never_imports_torch_or_scipy(tmp_path):
     """The whole convert path, run in-process, stays light (start-up time is the benchmark)."""
     src = tmp_path / "clip.bvh"
     src.write_text(chain_bvh_text())
-    code = ("import sys; from keydance.cli import main; rc = main(['convert', sys.argv[1], '-o', sys.argv[2]]); "
+    code = ("import sys; from keydance.cli.app import main; rc = main(['convert', sys.argv[1], '-o', sys.argv[2]]); "
             "assert rc == 0; bad = [m for m in ('torch', 'scipy', 'matplotlib') if m in sys.modules]; "
             "assert not bad, bad")
     proc = subprocess.run([sys.executable, "-c", code, str(src), str(tmp_path / "o.npz")],

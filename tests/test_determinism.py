@@ -7,7 +7,6 @@ import json
 
 import pytest
 import torch
-
 from conftest import CYPRUS_23, MELODY, needs_data, run_cli
 from test_interrupted import make_tiny_cache, train_in_process
 
@@ -41,7 +40,7 @@ def test_same_seed_same_weights(tiny):
             assert torch.equal(b["optimizer"]["state"][key][name], value), (key, name)
     assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])
     # the metrics the runs logged agree too, apart from the clock
-    logs = [[{k: v for k, v in json.loads(line).items() if k != "frames_per_s"}
+    logs = [[{k: v for k, v in json.loads(line).items() if k not in ("frames_per_s", "wall_s")}
              for line in (folder / n / "metrics.jsonl").read_text().splitlines()] for n in ("a", "b")]
     assert logs[0] == logs[1]
     # and the seed matters (so the equality above is not a constant)

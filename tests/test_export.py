@@ -7,7 +7,6 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import CYPRUS_23, needs_data
 
 from keydance.errors import KeydanceError
@@ -50,8 +49,8 @@ def _world_positions_bvhio(path, names):
 
 
 def test_bvh_round_trip_through_bvhio(tiny_cyprus, clip, tmp_path):
-    from keydance.metrics import bone_lengths
-    from keydance.synthesize import synthesize
+    from keydance.evaluate.metrics import bone_lengths
+    from keydance.synthesis.pipeline import synthesize
 
     frames = [100, 130, 170]
     r = synthesize(tiny_cyprus, [(clip, f) for f in frames], [30, 40])
@@ -80,7 +79,7 @@ def test_bvh_round_trip_through_bvhio(tiny_cyprus, clip, tmp_path):
 
 def test_npz_and_json_layouts(tiny_cyprus, clip, tmp_path):
     from keydance.io import load_motion
-    from keydance.synthesize import synthesize
+    from keydance.synthesis.pipeline import synthesize
 
     r = synthesize(tiny_cyprus, [(clip, 10), (clip, 20)], [10])
     npz = r.save(tmp_path / "dance.npz")
@@ -97,7 +96,7 @@ def test_npz_and_json_layouts(tiny_cyprus, clip, tmp_path):
 
 def test_bvh_refused_for_a_points_skeleton(tmp_path):
     from keydance.skeleton import get_skeleton
-    from keydance.synthesize import check_output
+    from keydance.synthesis.pipeline import check_output
 
     with pytest.raises(KeydanceError, match="positions only"):
         check_output(tmp_path / "dance.bvh", get_skeleton("melody"))
@@ -107,7 +106,7 @@ def test_bvh_refused_for_a_points_skeleton(tmp_path):
 def test_ik_reproduces_a_clip(clip):
     """Positions of real frames -> rotations -> positions, with the twist slerped between two
     keyframes 60 frames apart: every joint comes back, and the keyframes' rotations too."""
-    from keydance.ik import RotationRig, slerp_rotations
+    from keydance.synthesis.ik import RotationRig, slerp_rotations
 
     skel = clip.skeleton
     pos = clip.select(skel.joints)[100:161]
@@ -125,8 +124,8 @@ def test_ik_reproduces_a_clip(clip):
 
 
 def test_foot_lock_on_a_clip(clip):
-    from keydance.ik import foot_lock, foot_skating
-    from keydance.metrics import bone_lengths, contact_labels
+    from keydance.evaluate.metrics import bone_lengths, contact_labels
+    from keydance.synthesis.ik import foot_lock, foot_skating
 
     skel = clip.skeleton
     pos = clip.select(skel.joints)[100:171]
@@ -151,19 +150,19 @@ def _pixel_variance(path) -> float:
 def test_previews(clip, tmp_path):
     from PIL import Image
 
-    from keydance import render
+    from keydance.render import animation, plots
 
     skel = clip.skeleton
     pos = clip.select(skel.joints)[100:131]
     common = dict(positions=pos, parents=skel.parents, fps=30.0, key_frames=[0, 30], target_trajectory=pos[:, 0])
-    gif = render.write_gif(tmp_path / "a.gif", max_frames=6, size=200, **common)
+    gif = animation.write_gif(tmp_path / "a.gif", max_frames=6, size=200, **common)
     with Image.open(gif) as im:
         assert 6 <= im.n_frames <= 8  # every 6th frame and the keyframes
     assert _pixel_variance(gif) > 0
-    if render.mp4_writer_available():
-        mp4 = render.write_mp4(tmp_path / "a.mp4", size=160, **common)
+    if animation.mp4_writer_available():
+        mp4 = animation.write_mp4(tmp_path / "a.mp4", size=160, **common)
         assert mp4.read_bytes()[4:8] == b"ftyp"
-    t = render.plot_trajectory(tmp_path / "t.png", pos[:, 0], [pos[:, 0] + 3, pos[:, 0] - 3], [0, 30])
-    v = render.plot_velocity_factors(tmp_path / "v.png", np.ones((31, 5)), np.random.default_rng(0).random((31, 5)),
+    t = plots.plot_trajectory(tmp_path / "t.png", pos[:, 0], [pos[:, 0] + 3, pos[:, 0] - 3], [0, 30])
+    v = plots.plot_velocity_factors(tmp_path / "v.png", np.ones((31, 5)), np.random.default_rng(0).random((31, 5)),
                                      [0, 30], 30.0)
     assert _pixel_variance(t) > 0 and _pixel_variance(v) > 0

@@ -1,16 +1,15 @@
-"""The numpy recurrent loop (keydance.model.fast) against KeydanceNet.forward."""
+"""The numpy recurrent loop (keydance.model.rollout) against KeydanceNet.forward."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
+from conftest import MELODY, REPO, needs_data
 
 from keydance.model import KeydanceNet, build_config
-from keydance.model.fast import NumpyRollout, rollout_for, supported
+from keydance.model.rollout import NumpyRollout, rollout_for, supported
 from keydance.skeleton import get_skeleton
-
-from conftest import MELODY, REPO, needs_data
 
 
 def _batch(J: int, B: int, N: int, seed: int = 0) -> dict:
@@ -59,7 +58,7 @@ def test_generate_takes_the_numpy_loop_at_small_batches_with_the_same_result(mon
     from keydance.features import motion_features
     from keydance.inference import generate, requests_from_motion
     from keydance.io import load_motion
-    from keydance.model import fast
+    from keydance.model import rollout as fast
 
     net, _, sk = build_model(load_checkpoint(REPO / "checkpoints" / "melody.pt"))
     m = load_motion(MELODY / "DANCE_W_11", skeleton=sk)

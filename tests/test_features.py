@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import CYPRUS_23, CYPRUS_RAW, MELODY, needs_data, run_cli
+
 from keydance.features import compute_features, motion_features, positions_from_features
 from keydance.io import load_motion
 from keydance.skeleton import PART_NAMES, get_skeleton

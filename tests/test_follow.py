@@ -1,18 +1,17 @@
-"""The velocity-factor following step (keydance.follow) on real melody and Cyprus transitions."""
+"""The velocity-factor following step (keydance.synthesis.follow) on real melody and Cyprus transitions."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import CYPRUS_23, MELODY, needs_data
 
 
 def _transitions(path, N, count, predict=None):
     from keydance.baselines.interpolation import predict as interpolate
-    from keydance.evaluate import window_starts
+    from keydance.evaluate.metrics import velocity_factors_of
+    from keydance.evaluate.protocol import window_starts
     from keydance.io import load_motion
-    from keydance.metrics import velocity_factors_of
 
     m = load_motion(path)
     sk = m.skeleton
@@ -26,8 +25,8 @@ def _transitions(path, N, count, predict=None):
 @needs_data
 @pytest.mark.parametrize("path", [MELODY / "DANCE_C_2", CYPRUS_23 / "Sophie_Sad.bvh"], ids=["melody", "cyprus"])
 def test_following_meets_the_factors_and_keeps_the_rest(path):
-    from keydance.follow import follow_factors
-    from keydance.metrics import transition_metrics, velocity_factors_of
+    from keydance.evaluate.metrics import transition_metrics, velocity_factors_of
+    from keydance.synthesis.follow import follow_factors
 
     m, sk, k1, gt, pred, target = _transitions(path, 40, 12)
     out = follow_factors(pred, target, sk)
@@ -47,8 +46,8 @@ def test_following_meets_the_factors_and_keeps_the_rest(path):
 
 @needs_data
 def test_slower_and_faster_controls_give_slower_and_faster_motion():
-    from keydance.follow import follow_factors
-    from keydance.metrics import velocity_factors_of
+    from keydance.evaluate.metrics import velocity_factors_of
+    from keydance.synthesis.follow import follow_factors
 
     m, sk, k1, gt, pred, target = _transitions(MELODY / "DANCE_W_11", 40, 8)
     raw_dev = np.abs(velocity_factors_of(pred, sk) - target).mean()
@@ -62,8 +61,8 @@ def test_slower_and_faster_controls_give_slower_and_faster_motion():
 
 
 def test_short_transitions_and_zero_iterations_are_returned_as_they_are():
-    from keydance.follow import follow_factors
     from keydance.skeleton import get_skeleton
+    from keydance.synthesis.follow import follow_factors
 
     sk = get_skeleton("melody")
     x = np.random.default_rng(0).normal(size=(2, 2, sk.num_joints, 3))
@@ -75,9 +74,9 @@ def test_short_transitions_and_zero_iterations_are_returned_as_they_are():
 def test_hand_written_gradient_matches_torch_autograd():
     import torch
 
-    from keydance.follow import objective_and_gradient
-    from keydance.metrics import contact_labels
+    from keydance.evaluate.metrics import contact_labels
     from keydance.skeleton import get_skeleton
+    from keydance.synthesis.follow import objective_and_gradient
 
     sk = get_skeleton("melody")
     rng = np.random.default_rng(3)

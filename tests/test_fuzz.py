@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import CYPRUS_23, MELODY, needs_data
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import CYPRUS_23, MELODY, needs_data
 from keydance.errors import KeydanceError
 from keydance.io import load_motion
 

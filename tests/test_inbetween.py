@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import CYPRUS_23, MELODY, REPO, needs_data, run_cli
 
 SHIPPED = REPO / "checkpoints" / "melody.pt"
@@ -20,9 +19,9 @@ def _write_requests(path, clip, starts, length):
 @pytest.mark.parametrize("N", [10, 50])
 def test_interpolation_through_inbetween_matches_evaluate(tmp_path, N):
     from keydance.baselines.interpolation import predict
-    from keydance.evaluate import evaluate_method, window_starts
+    from keydance.evaluate.metrics import aggregate, transition_metrics
+    from keydance.evaluate.protocol import evaluate_method, window_starts
     from keydance.io import load_motion
-    from keydance.metrics import aggregate, transition_metrics
 
     clip = CYPRUS_23 / "Sophie_Sad.bvh"
     motion = load_motion(clip)
@@ -90,8 +89,8 @@ def test_bad_requests_are_one_line_errors(tmp_path):
 def test_follow_switch_through_inbetween(tmp_path):
     """The default model output follows the clip's velocity factors more closely than
     --no-follow does, and interpolation+follow more closely than interpolation; keys stay exact."""
+    from keydance.evaluate.metrics import velocity_factors_of
     from keydance.io import load_motion
-    from keydance.metrics import velocity_factors_of
 
     clip = MELODY / "DANCE_W_11"
     motion = load_motion(clip)

@@ -10,7 +10,7 @@ import pytest
 
 from keydance.baselines.interpolation import interpolate, interpolate_batch, predict, slerp_xyzw
 from keydance.errors import KeydanceError
-from keydance.evaluate import LENGTHS, evaluate_method, format_markdown, to_json, window_starts
+from keydance.evaluate.protocol import LENGTHS, evaluate_method, format_markdown, to_json, window_starts
 from keydance.motion import Motion
 from keydance.rotations import euler_to_quat_xyzw
 from keydance.skeleton import get_skeleton
@@ -129,7 +129,7 @@ def test_position_only_interpolation_turns_the_short_way():
 def test_evaluate_plugs_in_any_method(tmp_path):
     import json
 
-    from keydance.evaluate import evaluate_methods, run_evaluation
+    from keydance.evaluate.protocol import evaluate_methods, run_evaluation
     from keydance.io import save_motion
 
     m = _toy_motion(T=40)

@@ -23,7 +23,6 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from conftest import MELODY, needs_data
 
 pytestmark = needs_data
@@ -41,7 +40,7 @@ STEPS = 15  # 5 epochs
 
 def make_tiny_cache(folder: Path) -> tuple[Path, Path]:
     """A prepared cache of the first 120 frames of three melody dances, and the config file."""
-    from keydance.data import prepare
+    from keydance.data.cache import prepare
 
     for name in DANCES:
         doc = json.loads((MELODY / name / "skeletons.json").read_text())
@@ -72,7 +71,7 @@ def train_in_process(cache: Path, run: Path, cfg_file: Path, steps: int, seed: i
 
 def cli_in_process(argv: list[str]) -> tuple[int, str]:
     """keydance.cli.main(argv): (exit code, stderr)."""
-    from keydance.cli import main
+    from keydance.cli.app import main
 
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):

@@ -8,9 +8,18 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import (
+    BANDAI_DANCE,
+    CYPRUS_23,
+    CYPRUS_CLIPS,
+    CYPRUS_RAW,
+    FINGERS,
+    MELODY,
+    REPO,
+    chain_bvh_text,
+    needs_data,
+)
 
-from conftest import (BANDAI_DANCE, CYPRUS_23, CYPRUS_CLIPS, CYPRUS_RAW, FINGERS, MELODY, REPO,
-                      chain_bvh_text, needs_data)
 from keydance.errors import KeydanceError
 from keydance.io import bvh, load_motion, save_motion
 

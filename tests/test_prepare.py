@@ -7,9 +7,9 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import MELODY, needs_data, run_cli
-from keydance.data import load_clips, read_index, split_clips
+
+from keydance.data.cache import load_clips, read_index, split_clips
 
 # the five smallest melody sequences, read in place (never copied)
 DANCES = ["DANCE_W_24", "DANCE_W_22", "DANCE_W_23", "DANCE_W_18", "DANCE_W_10"]

@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 import torch
-
 from conftest import MELODY, REPO, needs_data, run_cli
+
 from keydance.baselines.rmi import RMIConfig, RMIModelConfig, RMINet, build_rmi_config, rmi_losses
 from keydance.checkpoint import load_checkpoint
 from keydance.errors import KeydanceError
@@ -106,7 +106,7 @@ def test_train_then_inbetween(cache, tmp_path):
     cfg.write_text(json.dumps(TINY))
     run = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    cmd = [sys.executable, "-m", "keydance.baselines.rmi", "train", "--data", str(cache), "--out", str(run),
+    cmd = [sys.executable, "-m", "keydance", "train", "--method", "rmi", "--data", str(cache), "--out", str(run),
            "--max-steps", "3", "--config", str(cfg), "--quiet", "--threads", "1"]
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]

@@ -13,12 +13,11 @@ import warnings
 
 import numpy as np
 import pytest
-
 from conftest import CYPRUS_23, MELODY, REPO, needs_data, run_cli
 
-from keydance import controls
-from keydance.controls import ControlWarning
 from keydance.errors import KeydanceError
+from keydance.synthesis import controls
+from keydance.synthesis.controls import ControlWarning
 
 CLIP = CYPRUS_23 / "Theodora_Pleased.bvh"
 
@@ -178,7 +177,7 @@ def test_range_warnings_name_the_control_and_the_excess():
 @needs_data
 def test_keyframes_exact_through_four_keyframes(tiny_cyprus):
     from keydance.io import load_motion
-    from keydance.synthesize import synthesize
+    from keydance.synthesis.pipeline import synthesize
 
     clip = load_motion(CLIP)
     frames = [300, 200, 250, 350]  # not increasing: the default trajectory is a spline
@@ -201,7 +200,7 @@ def test_keyframes_exact_through_four_keyframes(tiny_cyprus):
 @needs_data
 def test_velocity_scale_and_jump_steer_the_model(trained_melody, melody_keys):
     """The trained model moves faster with a higher velocity scale and rises with a jump."""
-    from keydance.synthesize import synthesize
+    from keydance.synthesis.pipeline import synthesize
 
     means = {}
     for s in (0.5, 1.0, 1.5):
@@ -219,7 +218,7 @@ def test_velocity_scale_and_jump_steer_the_model(trained_melody, melody_keys):
 
 @needs_data
 def test_foot_lock_lowers_skating_and_variants_differ(trained_melody, melody_keys):
-    from keydance.synthesize import synthesize
+    from keydance.synthesis.pipeline import synthesize
 
     r = _quiet(synthesize, trained_melody, melody_keys, [30, 30], foot_lock=True, variants=3, seed=1)
     for c in r.candidates:

@@ -12,8 +12,8 @@ import sys
 import numpy as np
 import pytest
 import torch
-
 from conftest import MELODY, needs_data, run_cli
+
 from keydance.checkpoint import load_checkpoint
 from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, build_config, preset
@@ -267,9 +267,10 @@ def test_velocity_factors_of_prediction_are_differentiable():
 @needs_data
 def test_tempo_augmentation_resamples_the_clip():
     from conftest import CYPRUS_23
+
+    from keydance.data.augment import retime_features
     from keydance.features import motion_features, positions_from_features
     from keydance.io import load_motion
-    from keydance.windows import retime_features
 
     m = load_motion(CYPRUS_23 / "Sophie_Sad.bvh")
     sk = m.skeleton

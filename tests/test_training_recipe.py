@@ -3,21 +3,19 @@
 from __future__ import annotations
 
 import json
-import math
 
-import numpy as np
 import pytest
 import torch
-
 from conftest import MELODY, needs_data, run_cli
+from test_train import TINY, _random_batch
+
 from keydance import train as train_mod
 from keydance.checkpoint import load_checkpoint
-from keydance.data import read_index, split_clips
+from keydance.data.cache import read_index, split_clips
 from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, build_config, use_reference_step
 from keydance.model.config import ModelConfig, TrainConfig, _apply
 from keydance.skeleton import get_skeleton
-from test_train import TINY, _random_batch
 
 CLIPS = ("DANCE_C_4", "DANCE_W_1", "DANCE_R_2", "DANCE_W_2", "DANCE_W_3")
 

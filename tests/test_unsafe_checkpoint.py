@@ -15,10 +15,10 @@ import warnings
 
 import pytest
 import torch
+from conftest import run_cli
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import run_cli
 from keydance.checkpoint import load_checkpoint, save_checkpoint
 from keydance.errors import KeydanceError
 from keydance.features import FEATURE_VERSION
@@ -58,7 +58,7 @@ def evil_checkpoint(path, payload, legacy: bool = False) -> None:
 
 def info_in_process(path) -> tuple[int, str]:
     """``keydance info PATH`` through keydance.cli.main: (exit code, stderr); warnings are errors."""
-    from keydance.cli import main
+    from keydance.cli.app import main
 
     err = io.StringIO()
     with (warnings.catch_warnings(), contextlib.redirect_stderr(err),

@@ -11,7 +11,6 @@ import subprocess
 
 import numpy as np
 import pytest
-
 from conftest import CYPRUS_23, needs_data
 
 CHROMIUM = next((p for p in (shutil.which("chromium"), "/usr/bin/chromium", shutil.which("chromium-browser"),
@@ -23,7 +22,7 @@ needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="chromium is not in
 def page(tmp_path_factory):
     """A viewer page of 40 frames of a Cyprus clip, keyframes at 0, 20 and 39."""
     from keydance.io import load_motion
-    from keydance.render import write_html
+    from keydance.render.viewer import write_html
 
     clip = load_motion(CYPRUS_23 / "Sophie_Sad.bvh")
     skel = clip.skeleton

@@ -3,7 +3,7 @@
 
 from keydance.baselines import interpolation
 
-#: Name -> predict function, for ``keydance.evaluate``.
+#: Name -> predict function, for ``keydance.evaluate.protocol``.
 BASELINES = {"interpolation": interpolation.predict}
 
 __all__ = ["BASELINES", "interpolation"]

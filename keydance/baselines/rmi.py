@@ -2,7 +2,7 @@
 learned baseline of SPEC section 7 (the "Harvey et al." row of Pan et al.'s Table 1).
 
 The architecture is the paper's (its section 3), on our position features instead of joint
-quaternions. Everything is in the transition's canonical frame (``keydance.windows``); per step
+quaternions. Everything is in the transition's canonical frame (``keydance.data.windows``); per step
 t -> t+1 (i = t - k1, tta = k2 - t frames to the target):
 
   state encoder  (FC 512, FC 256)  <- p^b_t (root-relative positions, facing frame), root velocity,
@@ -45,9 +45,7 @@ Choices and simplifications against the paper, all deliberate:
 
 from __future__ import annotations
 
-import argparse
 import logging
-import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -359,7 +357,7 @@ def build_rmi(ck: dict) -> tuple[RMINet, RMIConfig, Skeleton]:
     if ck.get("config", {}).get("kind") != KIND:
         kind = ck.get("config", {}).get("kind")
         raise KeydanceError(f"not an RMI checkpoint (config kind {kind!r}); "
-                            "train one with python -m keydance.baselines.rmi train")
+                            "train one with keydance train --method rmi")
     cfg = RMIConfig.from_dict(ck["config"])
     skel = Skeleton.from_dict(ck["skeleton"])
     net = RMINet(cfg.model, skel)
@@ -377,48 +375,3 @@ def predict_fn_from_checkpoint(ck: dict, batch_size: int = 256):
 
     net, _, skel = build_rmi(ck)
     return model_predict_fn(net, skel, batch_size=batch_size), skel
-
-
-# ----- command line -----
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m keydance.baselines.rmi",
-                                description="the RMI baseline (Harvey et al. 2020) on keydance data")
-    sub = p.add_subparsers(dest="command", required=True)
-    t = sub.add_parser("train", help="train RMI with the main model's curriculum and step budget")
-    t.add_argument("--data", nargs="+", required=True, help="data folders, clips or a prepared cache")
-    t.add_argument("--out", required=True, metavar="RUN")
-    t.add_argument("--max-steps", type=int)
-    t.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
-    t.add_argument("--config", help='TOML or JSON file of overrides, e.g. {"model": {"lstm_hidden": 512}}')
-    t.add_argument("--resume", action="store_true")
-    t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    t.add_argument("--seed", type=int)
-    t.add_argument("--skeleton")
-    t.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
-    t.add_argument("--quiet", action="store_true")
-    t.add_argument("--debug", action="store_true", help="show tracebacks")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    from keydance.cli import guarded
-
-    def run():
-        if args.threads:
-            torch.set_num_threads(args.threads)
-        cfg = None if args.resume else build_rmi_config(args.preset, args.config, args.seed)
-        return train_rmi(args.data, args.out, max_steps=args.max_steps, preset=args.preset, config=cfg,
-                         resume=args.resume, device=args.device, progress=not args.quiet, skeleton=args.skeleton)
-
-    code, s = guarded(run, args.debug)
-    if code:
-        return code
-    print(f"step {s['step']}, epoch {s['epoch']}, best validation LRP {s['best_val']:.2f} -> {s['run']}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

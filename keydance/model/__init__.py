@@ -2,7 +2,6 @@ from keydance.model.config import ABLATIONS, ModelConfig, RunConfig, build_confi
 from keydance.model.network import KeydanceNet
 
 
-
 def use_reference_step(on: bool = True) -> None:
     """Train and run with the plain reference implementation of the step (per-frame slicing,
     attention written out) instead of the fast one; the numbers are the same."""

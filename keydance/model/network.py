@@ -1,7 +1,7 @@
 """The network of the paper's section 3.2 (SPEC section 4), one class, ablations as switches.
 
 Everything the network sees is in the transition's canonical frame: the keyframe k1's root
-is moved to x = z = 0 and turned to face +Z (heights stay absolute); see ``keydance.windows``.
+is moved to x = z = 0 and turned to face +Z (heights stay absolute); see ``keydance.data.windows``.
 Per step t -> t+1 (i -> i+1 below, i = t - k1):
 
   state encoder (FC, FC, PReLU)   <- p^b_t, p^r_t, (cos, sin) o^r_t, c_t
@@ -162,7 +162,7 @@ class KeydanceNet(nn.Module):
     def prepare(self, batch: dict[str, torch.Tensor]) -> dict:
         """The per-transition half of ``forward``: everything that does not depend on the
         network's own output (controller encoders, target embedding, position code, the
-        interpolation prior), with the batch's tensors. Also used by ``keydance.model.fast``."""
+        interpolation prior), with the batch's tensors. Also used by ``keydance.model.rollout``."""
         cfg = self.cfg
         local, root, facing = batch["local"], batch["root"], batch["facing"]
         vfac = batch["vfac"]

@@ -3,7 +3,7 @@
 Protocol. For every clip and every transition length N in (10, 50, 100, 150), keyframe k1 runs
 over 0, 25, 50, ... while ``k1 + N + 1 < T`` (T = the clip's frames), and k2 = k1 + N. A method
 is given the clip (its keyframe poses and, as controls, its own root trajectory and velocity
-factors) and returns the global positions of frames k1..k2; ``keydance.metrics`` scores them.
+factors) and returns the global positions of frames k1..k2; ``keydance.evaluate.metrics`` scores them.
 The transitions of one length are pooled over all clips, then LRP is their mean and AVF / ART
 the shares under 1.0 cm/frame / 7.0 cm; the "avg" column is the plain mean over the lengths
 (as in the paper's tables).
@@ -48,8 +48,8 @@ from pathlib import Path
 import numpy as np
 
 from keydance.errors import KeydanceError, atomic_write
+from keydance.evaluate.metrics import DELTA_R, DELTA_V, aggregate, bone_lengths, concat, transition_metrics
 from keydance.features import foot_contacts, velocities
-from keydance.metrics import DELTA_R, DELTA_V, aggregate, bone_lengths, concat, transition_metrics
 from keydance.motion import Motion
 
 log = logging.getLogger(__name__)
@@ -208,7 +208,7 @@ def run_evaluation(paths: Sequence[str | os.PathLike], methods: Mapping[str, Pre
     """Load every clip under ``paths``, score each method (default: the baselines) and optionally
     write the JSON and Markdown reports. Returns {"clips", "protocol", "results", "markdown"}."""
     from keydance.baselines import BASELINES
-    from keydance.data import find_clips
+    from keydance.data.cache import find_clips
     from keydance.io import load_motion
 
     files = find_clips(list(paths))

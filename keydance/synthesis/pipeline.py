@@ -6,7 +6,7 @@ in one call: segment i is one ``keydance.inference.Request`` from keyframe i to 
 segments (of every candidate) go through ``generate`` together, batched by length, and the
 segments are chained on one timeline (frame 0 = the first keyframe, keyframe i at
 ``sum(lengths[:i])``). Each keyframe's pose appears exactly at its frame. Controls are made by
-``keydance.controls``.
+``keydance.synthesis.controls``.
 
 Post-processing, in order: optional foot locking (``keydance.ik.foot_lock``, contacts derived
 from the generated positions by the skeleton's thresholds) and, for rotation skeletons,
@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from keydance import controls
 from keydance.errors import KeydanceError, atomic_write, check_output_path
 from keydance.features import facing_angle, motion_features, velocities, velocity_factors
 from keydance.motion import Motion
 from keydance.skeleton import PART_NAMES, Skeleton
+from keydance.synthesis import controls
 
 log = logging.getLogger(__name__)
 
@@ -226,7 +226,7 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     keyframes: K >= 2 of: (J, 3) global cm poses in the checkpoint skeleton's joint order,
         (Motion, frame) or (path, frame) pairs, or "CLIP@FRAME" strings.
     lengths: K-1 frame counts between consecutive keyframes, 5..400 each.
-    trajectory: a spec of ``keydance.controls`` (clip, spline, line, arc:R, jump:H, squat:D,
+    trajectory: a spec of ``keydance.synthesis.controls`` (clip, spline, line, arc:R, jump:H, squat:D,
         BASE+jump:H, or a frame,x,y,z CSV); default ``clip`` when all keyframes come from one
         clip in increasing frame order, else ``spline``.
     velocity_scale, part_scale: multipliers of the velocity factors (global; per part name).
@@ -238,7 +238,7 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     variants: K candidates; the first uses the controls as given, the others perturb them
         (lateral path offset up to ``lateral_cm``, factors times 1 +- ``factor_fraction`` per
         part and segment), seeded by ``seed``.
-    follow: make each segment obey its velocity factors after the network (``keydance.follow``);
+    follow: make each segment obey its velocity factors after the network (``keydance.synthesis.follow``);
         False keeps the network's own speeds.
     Controls outside the training data's range issue ``controls.ControlWarning`` (also listed
     in ``Synthesis.warnings``); bad input raises ``KeydanceError``.
@@ -336,7 +336,7 @@ def _generate(net, skel: Skeleton, keys: list[Keyframe], key_frames: np.ndarray,
 def _rig(keys: list[Keyframe], skel: Skeleton, key_frames: np.ndarray, fps: float):
     """The IK skeleton and (T, J, 3, 3) reference rotations (keyframes' global rotations slerped
     between them), or (None, None) for points skeletons."""
-    from keydance.ik import RotationRig, slerp_rotations
+    from keydance.synthesis.ik import RotationRig, slerp_rotations
 
     if skel.kind != "rotations":
         return None, None
@@ -361,8 +361,8 @@ def _factors_of(positions: np.ndarray, skel: Skeleton) -> np.ndarray:
 
 def _finish(raw: np.ndarray, traj, fac, keys, key_frames, skel: Skeleton, rig, reference, lock: bool,
             fps: float) -> Candidate:
-    from keydance.ik import foot_lock, foot_skating
-    from keydance.metrics import contact_labels
+    from keydance.evaluate.metrics import contact_labels
+    from keydance.synthesis.ik import foot_lock, foot_skating
 
     def exported(pos):
         if rig is None:
@@ -470,40 +470,3 @@ def summary_lines(result: Synthesis) -> list[str]:
         lines.append(f"{len(result.candidates)} variants differ by {result.variant_spread:.1f} cm per joint on "
                      f"average (pairwise)")
     return lines
-
-
-
-def write_previews(result: Synthesis, gif: str | os.PathLike | None = None, mp4: str | os.PathLike | None = None,
-                   html: str | os.PathLike | None = None, plots: str | os.PathLike | None = None,
-                   variant: int = 0) -> list[Path]:
-    """GIF / MP4 / HTML of one candidate, and into folder ``plots``: trajectory.png (target and
-    every candidate's generated root path, top view) and velocity_factors.png."""
-    from keydance import render
-
-    cand = result.candidates[variant]
-    m = cand.motion
-    pos = m.positions  # the exported motion, in its own joint order
-    root = m.joints.index(result.skeleton.root)
-    common = dict(positions=pos, parents=m.parents, fps=result.fps, key_frames=result.key_frames,
-                  target_trajectory=cand.trajectory, root_index=root)
-    title = f"keydance · {result.skeleton.name} · {len(result.keyframes)} keyframes"
-    written = []
-    if gif:
-        written.append(render.write_gif(gif, title=title, **common))
-    if mp4:
-        written.append(render.write_mp4(mp4, title=title, **common))
-    if html:
-        written.append(render.write_html(html, joints=m.joints, title=title, **common))
-    if plots:
-        folder = Path(plots)
-        if folder.exists() and not folder.is_dir():
-            raise KeydanceError("--plots must be a folder", folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        r = result.skeleton.root_index
-        written.append(render.plot_trajectory(folder / "trajectory.png", cand.trajectory,
-                                              [c.positions[:, r] for c in [cand] + [c for c in result.candidates
-                                                                                    if c is not cand]],
-                                              result.key_frames))
-        written.append(render.plot_velocity_factors(folder / "velocity_factors.png", cand.target_factors,
-                                                    cand.generated_factors, result.key_frames, result.fps))
-    return written

@@ -1,5 +1,5 @@
 """Registration of the synthesis commands (synthesize, demo); the work is in
-``keydance.synthesize`` and ``keydance.demo``, imported (with torch) only when a command runs."""
+``keydance.synthesis.pipeline`` and ``keydance.demo``, imported (with torch) only when a command runs."""
 
 from __future__ import annotations
 
@@ -7,13 +7,11 @@ import sys
 import warnings
 from contextlib import contextmanager
 
-from keydance import cli
-
 
 @contextmanager
 def _warnings_to_stderr():
     """Print control warnings as one ``keydance: warning: ...`` line each, as they come."""
-    from keydance.controls import ControlWarning
+    from keydance.synthesis.controls import ControlWarning
 
     with warnings.catch_warnings():  # restores the filters and showwarning on exit
         warnings.simplefilter("always", ControlWarning)
@@ -39,16 +37,16 @@ def _threads(n: int) -> None:
 def _synthesize(args) -> None:
     from pathlib import Path
 
-    from keydance.controls import parse_part_values
     from keydance.errors import KeydanceError
-    from keydance.synthesize import (
+    from keydance.render.previews import write_previews
+    from keydance.synthesis.controls import parse_part_values
+    from keydance.synthesis.pipeline import (
         check_output,
         load_model,
         parse_keyframe_arg,
         summary_lines,
         synthesize,
         variant_path,
-        write_previews,
     )
 
     _threads(args.threads)
@@ -67,7 +65,7 @@ def _synthesize(args) -> None:
         if value and Path(value).suffix.lower() != suffix:
             raise KeydanceError(f"--{flag} output must end in {suffix}", value)
     if args.mp4:
-        from keydance.render import mp4_writer_available
+        from keydance.render.animation import mp4_writer_available
 
         if mp4_writer_available() is None:
             raise KeydanceError("--mp4 needs the imageio-ffmpeg package (pip install imageio-ffmpeg) or an ffmpeg "
@@ -136,5 +134,3 @@ def register(sub) -> None:
     d.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
     d.set_defaults(func=_demo)
 
-
-cli._EXTRA.append(register)

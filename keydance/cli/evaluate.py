@@ -6,7 +6,6 @@ import json
 import re
 from pathlib import Path
 
-from keydance import cli
 from keydance.errors import KeydanceError
 
 
@@ -42,7 +41,7 @@ def _method_fn(method: str, checkpoint: str | None, follow: bool = True):
         from keydance.baselines.interpolation import predict
 
         if method == "interpolation+follow":
-            from keydance.follow import following
+            from keydance.synthesis.follow import following
 
             return following(predict, None), None
         return predict, None
@@ -109,8 +108,8 @@ def _stem(name: str) -> str:
 
 
 def _evaluate(args) -> None:
-    from keydance.data import find_clips
-    from keydance.evaluate import evaluate_methods, format_markdown, to_json
+    from keydance.data.cache import find_clips
+    from keydance.evaluate.protocol import evaluate_methods, format_markdown, to_json
     from keydance.io import load_motion
 
     methods: dict = {}
@@ -133,7 +132,7 @@ def _evaluate(args) -> None:
             fn, s = predict_fn_from_checkpoint(ck)
             methods[f"RMI ({label})"] = fn  # the baseline as published
             if args.follow == "both":
-                from keydance.follow import following
+                from keydance.synthesis.follow import following
 
                 methods[f"RMI ({label}) + follow"] = following(fn, s)
         else:
@@ -221,5 +220,3 @@ def register(sub) -> None:
     e.add_argument("--out", metavar="DIR")
     e.set_defaults(func=_evaluate)
 
-
-cli._EXTRA.append(register)

@@ -1,12 +1,8 @@
-"""The ``keydance`` command: parse arguments, call the library, print. Nothing here is
-needed to use keydance from Python."""
+"""``keydance convert``, ``features``, ``info`` and ``prepare``: the data commands (no torch)."""
 
 from __future__ import annotations
 
-import argparse
 import json
-import logging
-import sys
 from pathlib import Path
 
 from keydance.errors import KeydanceError
@@ -61,7 +57,7 @@ def _info(args) -> None:
 
 
 def _prepare(args) -> None:
-    from keydance.data import prepare
+    from keydance.data.cache import prepare
 
     index = prepare(args.data, args.output, skeleton=args.skeleton, test_fraction=args.test_fraction,
                     val_fraction=args.val_fraction, seed=args.seed, progress=not args.quiet)
@@ -70,12 +66,7 @@ def _prepare(args) -> None:
           f"{index['_reused']} reused) -> {args.output}")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="keydance", description="Dance in-betweening from keyframes "
-                                "(Pan et al., Pacific Graphics 2021).")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
-    sub = p.add_subparsers(dest="command", required=True)
-
+def register(sub) -> None:
     c = sub.add_parser("convert", help="convert a motion file (BVH, melody JSON, .npz) to .npz or .bvh")
     c.add_argument("input")
     c.add_argument("-o", "--output", required=True)
@@ -105,40 +96,3 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--seed", type=int, default=0)
     pr.add_argument("--quiet", action="store_true")
     pr.set_defaults(func=_prepare)
-
-    for register in _EXTRA:
-        register(sub)
-    return p
-
-
-_EXTRA: list = []  # heavier commands register themselves here (see keydance/commands.py)
-
-
-def guarded(fn, debug: bool = False):
-    """Run ``fn()``; a KeydanceError becomes one stderr line and exit code 2 (unless ``debug``).
-    Returns (exit code, fn's result)."""
-    try:
-        return 0, fn()
-    except KeydanceError as err:
-        if debug:
-            raise
-        print(f"keydance: error: {err}", file=sys.stderr)
-        return 2, None
-    except KeyboardInterrupt:
-        print("keydance: interrupted", file=sys.stderr)
-        return 130, None
-
-
-def main(argv: list[str] | None = None) -> int:
-    from keydance import commands, commands_eval, commands_synth  # noqa: F401  (register; no torch)
-
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if not args.debug else logging.DEBUG,
-                        format="%(levelname)s %(message)s")
-    code, result = guarded(lambda: args.func(args), args.debug)
-    return code or int(result or 0)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

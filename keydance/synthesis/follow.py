@@ -82,7 +82,7 @@ class _Problem:
 
     def __init__(self, x0, target, skeleton: Skeleton, smooth: float, bones: float, stay: float,
                  feet: float = 0.0):
-        from keydance.metrics import contact_labels
+        from keydance.evaluate.metrics import contact_labels
 
         J = x0.shape[2]
         self.x0, self.target = x0, target

@@ -1,24 +1,35 @@
-"""Registration of the heavier commands; their modules (and torch) load only when run."""
+"""``keydance train`` (the paper's network or, with ``--method rmi``, the RMI baseline) and
+``keydance plot-training``; torch loads only when they run."""
 
 from __future__ import annotations
 
-from keydance import cli
+from keydance.errors import KeydanceError
 
 
 def _train(args) -> None:
     import torch
-
-    from keydance.model import build_config
-    from keydance.train import train
 
     torch.set_num_threads(args.threads) if args.threads else None
     if args.reference_step:
         from keydance.model import use_reference_step
 
         use_reference_step()
-    cfg = build_config(args.preset, args.config, args.ablation, args.seed)
-    summary = train(cfg, args.data, args.out, max_steps=args.max_steps, resume=args.resume,
-                    device=args.device, progress=not args.quiet, skeleton=args.skeleton)
+    if args.method == "rmi":
+        from keydance.baselines.rmi import build_rmi_config, train_rmi
+
+        if args.ablation:
+            raise KeydanceError("--ablation applies to the paper's network, not to --method rmi")
+        cfg = None if args.resume else build_rmi_config(args.preset, args.config, args.seed)
+        summary = train_rmi(args.data, args.out, max_steps=args.max_steps, preset=args.preset, config=cfg,
+                            resume=args.resume, device=args.device, progress=not args.quiet,
+                            skeleton=args.skeleton)
+    else:
+        from keydance.model import build_config
+        from keydance.train import train
+
+        cfg = build_config(args.preset, args.config, args.ablation, args.seed)
+        summary = train(cfg, args.data, args.out, max_steps=args.max_steps, resume=args.resume,
+                        device=args.device, progress=not args.quiet, skeleton=args.skeleton)
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:
@@ -27,7 +38,7 @@ def _train(args) -> None:
 
 
 def _plot_training(args) -> None:
-    from keydance.training_plot import plot_training
+    from keydance.render.training import plot_training
 
     out = plot_training(args.run, args.output)
     print(out)
@@ -35,6 +46,8 @@ def _plot_training(args) -> None:
 
 def register(sub) -> None:
     t = sub.add_parser("train", help="train the network (also under torchrun for DDP)")
+    t.add_argument("--method", choices=("keydance", "rmi"), default="keydance",
+                   help="the paper's network (default) or the RMI baseline (Harvey et al. 2020)")
     t.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
     t.add_argument("--config", help="TOML or JSON file of overrides, e.g. {\"train\": {\"lr\": 0.001}}")
     t.add_argument("--data", nargs="+", required=True, help="data folders, clips or a prepared cache")
@@ -57,5 +70,3 @@ def register(sub) -> None:
     p.add_argument("-o", "--output", help="PNG path (default RUN/training.png)")
     p.set_defaults(func=_plot_training)
 
-
-cli._EXTRA.append(register)

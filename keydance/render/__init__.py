@@ -1,0 +1,1 @@
+"""Pictures of motion: animations, plots, the HTML viewer, training curves."""

@@ -1,0 +1,110 @@
+"""Issue 12: the package's imports point one way (no cycle, nothing imports the CLI), and the
+public ``keydance.synthesize`` stays a function however often it is called."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+from conftest import MELODY, REPO, needs_data
+
+PACKAGE = REPO / "keydance"
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(REPO).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """module -> the keydance modules it imports, at module level or inside functions (each
+    ``from X import name`` counts as importing X.name where that is a module, else X)."""
+    files = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for name, path in files.items():
+        is_pkg = path.name == "__init__.py"
+        edges = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    pkg = name.split(".") if is_pkg else name.split(".")[:-1]
+                    pkg = pkg[: len(pkg) - node.level + 1]
+                    base = ".".join(pkg + ([base] if base else []))
+                targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in files else base for a in node.names]
+            else:
+                continue
+            for t in targets:
+                while t and t not in files:
+                    t = t.rpartition(".")[0]
+                if t and t != name:
+                    edges.add(t)
+        graph[name] = edges
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_graph_sees_imports():
+    g = import_graph()
+    assert "keydance.synthesis.pipeline" in g["keydance.cli.synth"]
+    assert "keydance.model.network" in g["keydance.model"]
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_no_import_cycle():
+    assert cycles(import_graph()) == []
+
+
+def test_nothing_imports_the_cli():
+    for name, edges in import_graph().items():
+        if name.startswith("keydance.cli") or name == "keydance.__main__":
+            continue
+        assert not [e for e in edges if e.startswith("keydance.cli")], name
+
+
+@needs_data
+def test_synthesize_can_be_called_again(tiny_cyprus):
+    import keydance
+
+    clip = REPO.parent / "shared" / "data" / "cyprus" / "authors-23joint"
+    first = next(p for p in sorted(clip.rglob("*.bvh")))
+    for _ in range(3):
+        r = keydance.synthesize(tiny_cyprus, [f"{first}@0", f"{first}@20"], [20], follow=False)
+        assert r.positions.shape[0] == 21
+    assert callable(keydance.synthesize)
