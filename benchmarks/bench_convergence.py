@@ -5,9 +5,14 @@ prepared data with the same seed, one thread each, side by side on the two cores
 the same machine; ``--sequential`` runs them one after the other instead). The baseline is the
 recipe the shipped `melody.pt` was trained with (``configs/melody-prior.json``: the full length
 curriculum of 66 epochs of 16 batches of 64, constant lr 1e-3, validation after every epoch)
-on the plain step (``--reference-step``). The target is the baseline's validation LRP at N = 50
-after its last step (1,056); the time of each run is the training wall clock, validation
-included, at its first validation at or below the target.
+on the plain step (``--reference-step``). The new recipe (``configs/melody-fast.json``) is the
+same curriculum with L_vfac measured in cm/frame (``loss.vfac_unit = 1``), the fast step
+compiled (``train.compile``), validation every 48 steps, and after the curriculum a cosine
+decay of the learning rate at the last lengths up to step 3,000 (the shipped model's long run).
+The target is the baseline's validation LRP at N = 50 after its last step (1,056); the time of
+each run is the training wall clock (compilation and validation included) at its first
+validation at or below the target. The new run is stopped there; ``keydance train --resume
+--out OUT/new`` continues it.
 
     .venv/bin/python benchmarks/bench_convergence.py [--data ../shared/data/melody] [--out runs/convergence]
 
@@ -43,7 +48,7 @@ def first_at(points, target: float):
     return next(((s, t, v) for s, t, v in points if v <= target), None)
 
 
-def launch(name: str, config: str, cache: Path, out: Path, seed: int, extra: list[str]) -> subprocess.Popen:
+def launch(name: str, config: str, extra: list[str], cache: Path, out: Path, seed: int) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "keydance", "train", "--preset", "cpu", "--config", config, "--data", str(cache),
            "--out", str(out / name), "--threads", "1", "--seed", str(seed), "--quiet", *extra]
     print(f"{name}: {' '.join(cmd[1:])}", flush=True)
@@ -86,27 +91,36 @@ def main() -> int:
     subprocess.run([sys.executable, "-m", "keydance", "prepare", args.data, "-o", str(cache), "--quiet"],
                    check=True, cwd=REPO)
     arms = {"baseline": (args.baseline_config, ["--reference-step"]), "new": (args.config, [])}
-    wall = {}
-    if args.sequential:
-        for name, (config, extra) in arms.items():
-            t = time.time()
-            if launch(name, config, cache, out, args.seed, extra).wait():
-                sys.exit(f"bench_convergence: the {name} run failed; see {out / (name + '.log')}")
-            wall[name] = time.time() - t
-    else:
-        t = time.time()
-        procs = {name: launch(name, config, cache, out, args.seed, extra) for name, (config, extra) in arms.items()}
-        for name, p in procs.items():
-            if p.wait():
-                sys.exit(f"bench_convergence: the {name} run failed; see {out / (name + '.log')}")
-            wall[name] = time.time() - t
+    base_proc = launch("baseline", *arms["baseline"], cache, out, args.seed)
+    if args.sequential and base_proc.wait():
+        sys.exit(f"bench_convergence: the baseline run failed; see {out / 'baseline.log'}")
+    new_proc = launch("new", *arms["new"], cache, out, args.seed)
+    # The new recipe may train on past the target (its step budget is the long run's): it is
+    # stopped once the baseline has set the target and the new run has reached it, or once it
+    # has trained as long as the baseline did without reaching it.
+    while True:
+        time.sleep(5)
+        if base_proc.poll() not in (None, 0):
+            new_proc.terminate()
+            sys.exit(f"bench_convergence: the baseline run failed; see {out / 'baseline.log'}")
+        done_new = new_proc.poll() is not None
+        if done_new and new_proc.returncode:
+            base_proc.terminate()
+            sys.exit(f"bench_convergence: the new run failed; see {out / 'new.log'}")
+        if base_proc.poll() is None:
+            continue
+        base_curve, new_curve = curve(out / "baseline"), curve(out / "new")
+        target, base_time = base_curve[-1][2], base_curve[-1][1]
+        if done_new or first_at(new_curve, target) or (new_curve and new_curve[-1][1] > base_time):
+            break
+    if not done_new:
+        new_proc.terminate()  # its last checkpoint stays: `keydance train --resume --out OUT/new` continues it
+        new_proc.wait()
     runs = {name: curve(out / name) for name in arms}
-    target = runs["baseline"][-1][2]
     for name, pts in runs.items():
         print(f"\n{name} ({arms[name][0]}): step, training s, validation LRP@50")
-        for s, t, v in pts:
-            print(f"  {s:5d} {t:8.1f} {v:7.2f}")
-        print(f"  whole process: {wall[name]:.0f} s")
+        for s_, t, v in pts:
+            print(f"  {s_:5d} {t:8.1f} {v:7.2f}")
     base, new = first_at(runs["baseline"], target), first_at(runs["new"], target)
     print(f"\ntarget: validation LRP@50 {target:.2f} cm (the baseline after step {runs['baseline'][-1][0]})")
     print(f"baseline reaches it at step {base[0]} after {base[1]:.0f} s")

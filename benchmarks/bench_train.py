@@ -60,7 +60,7 @@ def main() -> int:
         clips = load_clips(Path(tmp) / "cache", index, split="train")
     sampler = WindowSampler(clips, skel)
     rng = np.random.default_rng(0)
-    stats = window_stats(sampler, rng)
+    stats = window_stats(sampler, rng, preset("cpu").model.window // 2)
     print("| preset | parameters | batch | length | s/step | frames/s |")
     print("| --- | --- | --- | --- | --- | --- |")
     for name in ("cpu", "paper"):

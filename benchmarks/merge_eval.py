@@ -23,7 +23,7 @@ def _restore(res: dict) -> dict:
 
 def main(argv: list[str]) -> int:
     from keydance.errors import atomic_write
-    from keydance.evaluate.protocol import format_markdown, to_json
+    from keydance.evaluate.report import format_markdown, to_json
 
     if len(argv) < 2:
         print(__doc__, file=sys.stderr)

@@ -1,6 +1,7 @@
 """Self-describing checkpoints: weights, resolved config, skeleton definition, normalisation
 statistics (model buffers), feature-layout version, training state. Loaded with
-``weights_only=True`` so a file can never run code."""
+``weights_only=True`` so a file can never run code. Save, load, summarise, slim; ``build_model``
+hands a loaded one to the model registry."""
 
 from __future__ import annotations
 
@@ -25,18 +26,26 @@ def save_checkpoint(state: dict, path: str | os.PathLike) -> None:
 
 
 def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
-    import torch
-
+    """A checkpoint file's dict, read as weights and plain data only, its contents checked."""
     path = Path(path)
     if path.is_dir():
         raise KeydanceError("is a folder, expected a checkpoint .pt file", path)
     if not path.is_file():
         raise KeydanceError("checkpoint not found", path)
+    ck = _read_weights_only(path, map_location)
+    _check_contents(ck, path)
+    return ck
+
+
+def _read_weights_only(path: Path, map_location) -> object:
+    """``torch.load(weights_only=True)``, every failure told as one KeydanceError line."""
+    import torch
+
     try:
         with warnings.catch_warnings():
             # e.g. "Detected pickle protocol 4": not the user's concern, and a second stderr line
             warnings.simplefilter("ignore", UserWarning)
-            ck = torch.load(path, map_location=map_location, weights_only=True)
+            return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
         # torch's own text advises weights_only=False; say instead what was refused.
         found = re.search(r"GLOBAL\s+([\w.]+)", str(err))
@@ -50,6 +59,12 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
         msg = re.sub(r"\x1b\[[0-9;]*m", "", msg).split(". ")[0][:160]
         raise KeydanceError(f"not a readable checkpoint ({type(err).__name__}{': ' + msg if msg else ''})",
                             path) from None
+
+
+def _check_contents(ck, path: Path) -> None:
+    """Weights (a dict of tensors), a config dict, a skeleton dict, this keydance's feature version."""
+    import torch
+
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
         raise KeydanceError("not a keydance checkpoint (no model weights or config)", path)
     weights = ck["model"]
@@ -59,37 +74,27 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     if ck.get("feature_version") != FEATURE_VERSION:
         raise KeydanceError(f"checkpoint has feature version {ck.get('feature_version')}, this keydance "
                             f"reads {FEATURE_VERSION}", path)
-    return ck
 
 
 def build_model(ck: dict):
-    """The network of a checkpoint (keydance's or the RMI baseline's), weights loaded, in eval
-    mode: (net, config, skeleton)."""
-    from keydance.model import KeydanceNet, RunConfig
-    from keydance.skeleton import Skeleton
+    """The network of a loaded checkpoint, weights loaded, in eval mode: (net, config, skeleton).
+    The model family is the registry's for the config's kind (``keydance.model.registry``); the
+    paper's network is always registered, a baseline once ``keydance.baselines`` is imported."""
+    from keydance import losses  # noqa: F401  (registers the "keydance" family)
+    from keydance.model.registry import build_from_checkpoint
 
-    if ck["config"].get("kind") == "rmi":
-        from keydance.baselines.rmi import build_rmi
-
-        return build_rmi(ck)
-
-    cfg = RunConfig.from_dict(ck["config"])
-    skeleton = Skeleton.from_dict(ck["skeleton"])
-    net = KeydanceNet(cfg.model, skeleton)
-    net.load_state_dict(ck["model"])
-    net.eval()
-    return net, cfg, skeleton
+    return build_from_checkpoint(ck)
 
 
 def checkpoint_info(path: str | os.PathLike) -> dict:
     ck = load_checkpoint(path)
     params = sum(v.numel() for k, v in ck["model"].items()
                  if not any(k.endswith(s) for s in ("_mean", "_std", "part_weights", "bone_index", "contact_index")))
-    return dict(file=str(path), step=ck.get("step"), epoch=ck.get("epoch"), preset=ck["config"].get("preset"),
-                ablation=ck["config"].get("ablation"), skeleton=ck.get("skeleton", {}).get("name"),
-                parameters=int(params), feature_version=ck.get("feature_version"),
-                curriculum=ck.get("curriculum"), best_val=ck.get("best_val"),
-                wall_time_s=ck.get("wall_time_s"), machine=ck.get("machine"))
+    return {"file": str(path), "step": ck.get("step"), "epoch": ck.get("epoch"),
+            "preset": ck["config"].get("preset"), "ablation": ck["config"].get("ablation"),
+            "skeleton": ck.get("skeleton", {}).get("name"), "parameters": int(params),
+            "feature_version": ck.get("feature_version"), "curriculum": ck.get("curriculum"),
+            "best_val": ck.get("best_val"), "wall_time_s": ck.get("wall_time_s"), "machine": ck.get("machine")}
 
 
 def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
@@ -97,6 +102,6 @@ def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
     ``--resume`` needs), so the file is a third of the size."""
     ck = load_checkpoint(src)
     ck = {k: v for k, v in ck.items() if k != "optimizer"}
-    ck["slim_of"] = dict(step=ck.get("step"), source=Path(src).name)
+    ck["slim_of"] = {"step": ck.get("step"), "source": Path(src).name}
     save_checkpoint(ck, dst)
     return ck

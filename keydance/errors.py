@@ -44,6 +44,19 @@ def check_output_path(out: str | os.PathLike, inputs: list[str | os.PathLike]) -
     return out
 
 
+def read_input(path: Path) -> bytes:
+    """The bytes of an input file; a missing, unreadable or empty file is a KeydanceError."""
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise KeydanceError("file not found", path) from None
+    except OSError as err:
+        raise KeydanceError(f"cannot read ({err.strerror})", path) from None
+    if not data.strip():
+        raise KeydanceError("file is empty", path)
+    return data
+
+
 @contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator:
     """Open a temporary file beside ``path`` and rename it over ``path`` only on success."""

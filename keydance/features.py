@@ -12,6 +12,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from keydance import kinematics
 from keydance.errors import KeydanceError
 from keydance.rotations import rotate_y
 from keydance.skeleton import Skeleton
@@ -47,30 +48,6 @@ def facing_angle(positions: np.ndarray, skeleton: Skeleton) -> np.ndarray:
     return np.arctan2(-across[..., 2], across[..., 0])
 
 
-def velocities(positions: np.ndarray) -> np.ndarray:
-    """(T, J, 3) -> (T, J, 3) with v_t = x_t - x_{t-1}, v_0 = v_1."""
-    if len(positions) < 2:
-        raise KeydanceError("velocities need at least 2 frames")
-    v = np.empty_like(positions)
-    v[1:] = positions[1:] - positions[:-1]
-    v[0] = v[1]
-    return v
-
-
-def velocity_factors(vel: np.ndarray, skeleton: Skeleton) -> np.ndarray:
-    """(T, J, 3) cm/frame -> (T, 5): per part sum_j w_j |v_j| / sum_j w_j (paper eq. 1)."""
-    return np.linalg.norm(vel, axis=-1) @ skeleton.part_weights().T
-
-
-def foot_contacts(positions: np.ndarray, vel: np.ndarray, skeleton: Skeleton) -> np.ndarray:
-    """(T, 4) 0/1: the foot joint is slow and near its lowest height in the clip."""
-    idx = skeleton.contact_indices
-    speed = np.linalg.norm(vel[:, idx], axis=-1)
-    height = positions[:, idx, 1]
-    low = height - height.min(axis=0, keepdims=True) < skeleton.contact_height
-    return ((speed < skeleton.contact_speed) & low).astype(np.float32)
-
-
 def compute_features(positions: np.ndarray, skeleton: Skeleton) -> Features:
     """Global positions (T, J, 3) cm in ``skeleton.joints`` order -> Features."""
     positions = np.asarray(positions, np.float64)
@@ -82,14 +59,14 @@ def compute_features(positions: np.ndarray, skeleton: Skeleton) -> Features:
     root = positions[:, r]
     others = np.delete(positions, r, axis=1) - root[:, None]
     local = rotate_y(others, -angle)
-    vel = velocities(positions)
+    vel = kinematics.velocities(positions)
     return Features(
         root_position=root,
         facing_angle=angle,
         local_positions=local,
         velocities=vel,
-        contacts=foot_contacts(positions, vel, skeleton),
-        velocity_factors=velocity_factors(vel, skeleton),
+        contacts=kinematics.foot_contacts(positions, skeleton).astype(np.float32),
+        velocity_factors=kinematics.velocity_factors(vel, skeleton),
     )
 
 

@@ -1,7 +1,7 @@
 """Model inference on world-frame requests: keyframes and controls in, global positions out.
 
 Both ``keydance inbetween`` and ``keydance.synthesis.pipeline`` go through ``generate``: it puts each
-request into its canonical frame (``keydance.windows.canonical``), runs the network in batches
+request into its canonical frame (``keydance.data.windows.canonical``), runs the network in batches
 of equal length, and maps the result back to the world.
 """
 
@@ -14,6 +14,7 @@ import torch
 
 from keydance.data.windows import canonical, to_torch
 from keydance.features import compute_features
+from keydance.kinematics import interpolate_pose
 from keydance.model import rollout
 from keydance.rotations import rotate_y
 from keydance.skeleton import Skeleton
@@ -42,20 +43,19 @@ class Request:
 
 
 def request_arrays(reqs: list[Request], skeleton: Skeleton) -> dict[str, np.ndarray]:
-    """World-frame (B, N+1, ...) arrays in the layout ``keydance.windows.gather`` makes."""
+    """World-frame (B, N+1, ...) arrays in the layout ``keydance.data.windows.gather`` makes."""
     N = reqs[0].length
     B = len(reqs)
     J = skeleton.num_joints
     r = skeleton.root_index
-    out = dict(local=np.zeros((B, N + 1, J - 1, 3)), root=np.zeros((B, N + 1, 3)), facing=np.zeros((B, N + 1)),
-               contacts=np.zeros((B, N + 1, 4)), vel=np.zeros((B, N + 1, J, 3)), vfac=np.zeros((B, N + 1, 5)))
+    out = {"local": np.zeros((B, N + 1, J - 1, 3)), "root": np.zeros((B, N + 1, 3)), "facing": np.zeros((B, N + 1)),
+           "contacts": np.zeros((B, N + 1, 4)), "vel": np.zeros((B, N + 1, J, 3)), "vfac": np.zeros((B, N + 1, 5))}
     for b, q in enumerate(reqs):
         prev = q.key1 if q.before is None else q.before
         f = compute_features(np.stack([prev, q.key1, q.key2]), skeleton)
-        a = np.linspace(0.0, 1.0, N + 1)
-        d = np.angle(np.exp(1j * (f.facing_angle[2] - f.facing_angle[1])))  # shortest turn
-        out["facing"][b] = f.facing_angle[1] + a * d
-        out["local"][b] = f.local_positions[1] + a[:, None, None] * (f.local_positions[2] - f.local_positions[1])
+        out["local"][b], out["facing"][b] = interpolate_pose(f.local_positions[1], f.local_positions[2],
+                                                             f.facing_angle[1], f.facing_angle[2],
+                                                             np.linspace(0.0, 1.0, N + 1))
         out["root"][b] = q.trajectory
         out["root"][b, 0] = q.key1[r]
         out["root"][b, N] = q.key2[r]

@@ -29,7 +29,9 @@ def velocities(positions: np.ndarray) -> np.ndarray:
 def speed_factors(vel, part_weights, eps: float = 0.0):
     """(..., J, 3) velocities, (5, J) part weights (rows sum to 1) -> (..., 5): per body part the
     weighted mean joint speed (paper eq. 1). ``eps`` > 0 smooths the norm at zero (gradients)."""
-    return ((vel * vel).sum(-1) + eps) ** 0.5 @ part_weights.T
+    square = (vel * vel).sum(-1) + eps
+    speed = square.sqrt() if hasattr(square, "sqrt") else np.sqrt(square)  # torch tensor or numpy array
+    return speed @ part_weights.T
 
 
 def velocity_factors(vel: np.ndarray, skeleton: Skeleton) -> np.ndarray:
@@ -49,9 +51,9 @@ def bone_lengths(positions: np.ndarray, skeleton: Skeleton) -> np.ndarray:
 
 
 def median_bone_lengths(positions: np.ndarray, skeleton: Skeleton) -> np.ndarray:
-    """(T, J, 3) cm -> (n_bones,) cm: each bone's median length over a clip (marker data's bone
-    lengths vary from frame to frame)."""
-    return np.median(bone_lengths(positions, skeleton), axis=0)
+    """(..., T, J, 3) cm -> (..., n_bones) cm: each bone's median length over the T frames (marker
+    data's bone lengths vary from frame to frame)."""
+    return np.median(bone_lengths(positions, skeleton), axis=-2)
 
 
 def foot_contacts(positions: np.ndarray, skeleton: Skeleton) -> np.ndarray:

@@ -3,13 +3,18 @@
 L = 0.3 L_rec + 0.2 L_con + 0.15 L_root + 0.2 L_key + 0.15 L_vfac, L_con = L_bone +
 L_contact + L_velocity. L_rec is the MSE of z-scored quantities (each group by the model's
 normalisation statistics); the geometric terms are in units of ``length_unit_cm``.
+
+Also registers the paper's network as the model family "keydance" (``keydance.model.registry``):
+these losses are the last of its ingredients.
 """
 
 from __future__ import annotations
 
 import torch
 
-from keydance.model.config import LossConfig
+from keydance.model.config import LossConfig, RunConfig
+from keydance.model.network import KeydanceNet
+from keydance.model.registry import DEFAULT_KIND, ModelFamily, register
 
 
 def _mse_over_frames(x: torch.Tensor) -> torch.Tensor:
@@ -26,6 +31,10 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
     gt = {k: batch[k][:, 1:] for k in ("local", "root", "facing", "contacts", "vel")}
     N = gt["root"].shape[1]
     # --- reconstruction (z-scored) ---
+    # 0.1: the root error is scaled by droot_std, the spread of one frame's root step rather than
+    # of root positions, so its z-score can run far above the other groups'; 0.1 keeps it from
+    # swamping L_rec. 0.5: the (cos, sin) error summed over its two components, halved to their
+    # mean like every other group (about half the squared facing error, in rad^2).
     rec = (
         (((pred["local"] - gt["local"]) / model.local_std) ** 2).flatten(2).mean(-1)
         + (((pred["root"] - gt["root"]) / model.droot_std) ** 2).mean(-1) * 0.1
@@ -70,9 +79,23 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
         # keyframes") reads as the nearer keyframe weighing more, which is what we do.
         key = ((1 - w) * e1 + w * e2).mean()
     # --- velocity factors of the predicted motion against the given ones ---
-    vfac = (((pred["vfac"] - batch["vfac"][:, 1:]) / u) ** 2).sum(-1).mean()
+    vfac = (((pred["vfac"] - batch["vfac"][:, 1:]) / (cfg.vfac_unit or u)) ** 2).sum(-1).mean()
     total = cfg.w_rec * rec + cfg.w_con * con + cfg.w_root * root + cfg.w_vfac * vfac
     if use_key:
         total = total + cfg.w_key * key
-    return dict(total=total, rec=rec, con=con, bone=bone, contact=contact, velocity=velocity,
-                root=root, key=key, vfac=vfac)
+    return {"total": total, "rec": rec, "con": con, "bone": bone, "contact": contact, "velocity": velocity,
+            "root": root, "key": key, "vfac": vfac}
+
+
+def _keydance_losses(pred: dict, batch: dict, net: KeydanceNet, cfg: RunConfig) -> dict:
+    return compute_losses(pred, batch, net, cfg.loss, batch["bones"], use_key=not cfg.train.no_key_loss)
+
+
+KEYDANCE = register(ModelFamily(
+    kind=DEFAULT_KIND,
+    config_from_dict=RunConfig.from_dict,
+    build_net=lambda cfg, skel: KeydanceNet(cfg.model, skel),
+    optimizer=lambda params, cfg: torch.optim.Adam(params, lr=cfg.train.lr),
+    losses=_keydance_losses,
+    beta=lambda cfg, cur, epoch: cur.beta(epoch),
+))

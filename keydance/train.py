@@ -11,24 +11,25 @@ import json
 import logging
 import math
 import os
-import platform
 import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
 
 import numpy as np
 import torch
 
+import keydance.losses  # noqa: F401  (registers the "keydance" model family)
 from keydance.checkpoint import load_checkpoint, save_checkpoint
+from keydance.curriculum import Curriculum
 from keydance.data.cache import load_clips, prepare, read_index
-from keydance.data.windows import WindowSampler, canonical, gather, to_torch, window_stats
-from keydance.errors import KeydanceError, atomic_write
+from keydance.data.windows import WindowSampler, to_torch, window_stats
+from keydance.errors import KeydanceError
 from keydance.features import FEATURE_VERSION
-from keydance.losses import compute_losses
-from keydance.model import KeydanceNet, RunConfig
+from keydance.model.registry import ModelFamily, family_of
+from keydance.runs import hold_run_lock, machine, start_run_logs
 from keydance.skeleton import Skeleton
+from keydance.validation import validate, validation_windows
 
 log = logging.getLogger(__name__)
 
@@ -48,147 +49,79 @@ def resolve_data(paths: list[str], run_dir: Path, skeleton: str | None = None) -
     return cache
 
 
-def machine() -> str:
-    return f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, torch {torch.__version__}".strip()
+@dataclass
+class Distributed:
+    """This process's place in a torchrun job (world 1, rank 0 without one)."""
+
+    world: int
+    rank: int
+    device: torch.device
+
+    @property
+    def ddp(self) -> bool:
+        return self.world > 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
 
 
-class Curriculum:
-    """min_len and max_len start at 5; max_len +1 per epoch, min_len +4 every 5 epochs."""
-
-    def __init__(self, cfg):
-        if cfg.lr_schedule not in ("constant", "cosine"):
-            raise KeydanceError(f"train.lr_schedule must be constant or cosine, not {cfg.lr_schedule!r}")
-        self.cfg = cfg
-
-    def lengths(self, epoch: int) -> tuple[int, int]:
-        c = self.cfg
-        if c.steps:  # a step budget: the lengths stay at the curriculum's last ones
-            epoch = min(epoch, (c.max_len_stop - c.max_len_start) // max(c.max_len_growth, 1))
-        max_len = c.max_len_start + c.max_len_growth * epoch
-        min_len = min(c.min_len_start + c.min_len_growth * (epoch // c.min_len_every), max_len)
-        return min_len, max_len
-
-    def done(self, epoch: int, step: int = 0) -> bool:
-        if self.cfg.steps:
-            return step >= self.cfg.steps
-        return self.lengths(epoch)[1] > self.cfg.max_len_stop
-
-    def lr(self, step: int) -> float:
-        """Learning rate of step ``step`` (0-based): warm-up, then constant or cosine."""
-        c = self.cfg
-        if c.warmup_steps and step < c.warmup_steps:
-            return c.lr * (step + 1) / c.warmup_steps
-        if c.lr_schedule == "constant" or not c.steps:
-            return c.lr
-        t = min(1.0, (step - c.warmup_steps) / max(c.steps - c.warmup_steps, 1))
-        return c.lr * (c.lr_final + (1 - c.lr_final) * 0.5 * (1 + math.cos(math.pi * t)))
-
-    def beta(self, epoch: int) -> float:
-        return max(self.cfg.ss_min, self.cfg.ss_decay ** epoch)
-
-
-@dataclass(frozen=True)
-class Method:
-    """What the loop needs to know of a model: how to read its config, build it, optimise it
-    and score it. The loop itself is the same for every method (Pan et al., RMI)."""
-
-    config_from_dict: Callable[[dict], Any]
-    build_net: Callable[[Any, Skeleton], torch.nn.Module]
-    optimizer: Callable[[Any, Any], torch.optim.Optimizer]  # (parameters, config)
-    losses: Callable[[dict, dict, torch.nn.Module, Any], dict]  # (pred, batch, net, config)
-    beta: Callable[[Any, "Curriculum", int], float]  # scheduled-sampling probability at an epoch
-    name: str = "train"
-
-
-PAN = Method(
-    config_from_dict=RunConfig.from_dict,
-    build_net=lambda cfg, skel: KeydanceNet(cfg.model, skel),
-    optimizer=lambda params, cfg: torch.optim.Adam(params, lr=cfg.train.lr),
-    losses=lambda pred, batch, net, cfg: compute_losses(pred, batch, net, cfg.loss, batch["bones"],
-                                                        use_key=not cfg.train.no_key_loss),
-    beta=lambda cfg, cur, epoch: cur.beta(epoch),
-)
-
-
-def validation_windows(clips, lengths, stride: int, cap: int):
-    """Fixed (clip, k1) picks per length, SPEC 7's protocol, evenly thinned to at most ``cap``."""
-    out = {}
-    for N in lengths:
-        picks = [(c, k) for c, clip in enumerate(clips) for k in range(0, clip.features.num_frames - N - 1, stride)]
-        if len(picks) > cap:
-            keep = np.linspace(0, len(picks) - 1, cap).round().astype(int)
-            picks = [picks[i] for i in keep]
-        if picks:
-            out[N] = picks
-    return out
-
-
-@torch.no_grad()
-def validate(net: KeydanceNet, skeleton: Skeleton, features, windows: dict, device) -> dict:
-    from keydance.evaluate.metrics import aggregate, transition_metrics
-
-    net.eval()
-    res = {}
-    for N, picks in windows.items():
-        parts = []
-        for s in range(0, len(picks), 256):
-            arr = canonical(gather(features, picks[s:s + 256], N))
-            b = to_torch(arr, device)
-            pred = net(b)
-            gt = net.to_global(b["local"], b["root"], b["facing"])  # (B, N+1, J, 3)
-            p = torch.cat([gt[:, :1], pred["positions"]], 1)
-            parts.append(transition_metrics(p.cpu().double().numpy(), gt.cpu().double().numpy(), skeleton))
-        cat = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
-        agg = aggregate(cat)
-        res[N] = {k: float(agg[k]) for k in ("LRP", "AVF", "ART")}
-    net.train()
-    if res:
-        res["mean_LRP"] = float(np.mean([v["LRP"] for v in res.values()]))
-    return res
-
-
-def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: bool = False,
-          device: str = "cpu", progress: bool = True, skeleton: str | None = None, method: Method = PAN) -> dict:
-    """Train (or resume) a run in ``out``; returns a summary. Under torchrun, uses DDP."""
+def setup_distributed(device: str) -> Distributed:
+    """Join the torchrun process group if there is one (nccl on GPUs, gloo on CPUs)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
-    ddp = world > 1
+    local = int(os.environ.get("LOCAL_RANK", "0"))
     if device == "cuda" and not torch.cuda.is_available():
         raise KeydanceError("--device cuda was asked for but no CUDA GPU is available")
-    if ddp:
+    if world > 1:
         import torch.distributed as dist
 
-        backend = "nccl" if device == "cuda" else "gloo"
         if not dist.is_initialized():
-            dist.init_process_group(backend)
+            dist.init_process_group("nccl" if device == "cuda" else "gloo")
         if device == "cuda":
-            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-    dev = torch.device(device if device != "cuda" else f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")
+            torch.cuda.set_device(local)
+    return Distributed(world, rank, torch.device(device if device != "cuda" else f"cuda:{local}"))
+
+
+def open_run(out: str, resume: bool, dist: Distributed):
+    """(run folder, its lock or None, the checkpoint to resume or None). Rank 0 makes the folder,
+    holds its lock and clears half-written temporaries; a fresh run refuses a used folder."""
     run = Path(out)
     lock = None
-    if rank == 0:
+    if dist.main:
         run.mkdir(parents=True, exist_ok=True)
         lock = hold_run_lock(run)
         for stale in run.glob(".checkpoint-*.pt.*.tmp"):  # half-written by a killed run
             stale.unlink(missing_ok=True)
-    last_path, best_path = run / "checkpoint-last.pt", run / "checkpoint-best.pt"
-    ck = None
+    last_path = run / "checkpoint-last.pt"
     if resume:
         if not last_path.is_file():
             raise KeydanceError("--resume: no checkpoint-last.pt to resume from", run)
-        ck = load_checkpoint(last_path)
-        cfg = method.config_from_dict(ck["config"])
-    elif last_path.exists() and rank == 0:
+        return run, lock, load_checkpoint(last_path)
+    if last_path.exists() and dist.main:
         raise KeydanceError("run folder already has a checkpoint; pass --resume or choose a new --out", run)
-    tc = cfg.train
-    set_seed(tc.seed)
-    if ddp:
-        import torch.distributed as dist
+    return run, lock, None
 
-        dist.barrier()  # rank 0 made the folder and prepared nothing yet
-        cache = resolve_data(data, run, skeleton) if rank == 0 else None
+
+@dataclass
+class TrainingData:
+    index: dict  # the cache's index.json
+    skeleton: Skeleton
+    train_clips: list  # with the tempo copies
+    val_clips: list  # the 'val' split's, never 'test'
+    sampler: WindowSampler
+
+
+def load_training_data(tc, data: list[str], run: Path, skeleton: str | None, dist: Distributed) -> TrainingData:
+    """The prepared cache (rank 0 prepares it; the others are told where), split into training
+    clips (with their tempo copies) and validation clips, and the training window sampler."""
+    if dist.ddp:
+        import torch.distributed as tdist
+
+        tdist.barrier()  # rank 0 made the folder and prepared nothing yet
+        cache = resolve_data(data, run, skeleton) if dist.main else None
         obj = [str(cache) if cache else None]
-        dist.broadcast_object_list(obj, src=0)
+        tdist.broadcast_object_list(obj, src=0)
         cache = Path(obj[0])
     else:
         cache = resolve_data(data, run, skeleton)
@@ -196,7 +129,7 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     skel = Skeleton.from_dict(index["skeleton"])
     train_clips = load_clips(cache, index, split="train")
     val_clips = load_clips(cache, index, split="val")  # never the test clips
-    if not val_clips and rank == 0:
+    if not val_clips and dist.main:
         log.warning("the data has no validation clips (prepare --val-fraction); training without validation")
     if not train_clips:
         raise KeydanceError("no training clips in the data", cache)
@@ -210,163 +143,222 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     sampler = WindowSampler(train_clips, skel, mirror=tc.mirror)
     if sampler.lengths.max() < tc.min_len_start + 2:
         raise KeydanceError("every training clip is shorter than the shortest transition", cache)
-    net = method.build_net(cfg, skel).to(dev)
+    return TrainingData(index, skel, train_clips, val_clips, sampler)
+
+
+def build_network(family: ModelFamily, cfg, data: TrainingData, ck: dict | None, dist: Distributed):
+    """(net, the module to call: net or its DDP wrapper): a resumed run's weights, or fresh
+    weights with normalisation statistics measured on training windows."""
+    net = family.build_net(cfg, data.skeleton).to(dist.device)
     if ck is not None:
         net.load_state_dict(ck["model"])
     else:
-        stats = window_stats(sampler, np.random.default_rng([tc.seed, 12345]))
+        window = getattr(cfg.model, "window", None)  # the controllers' (a family without them has none)
+        stats = window_stats(data.sampler, np.random.default_rng([cfg.train.seed, 12345]),
+                             None if window is None else window // 2)
         net.set_stats(stats)
-        net.to(dev)
-    model = net
-    if ddp:
-        from torch.nn.parallel import DistributedDataParallel
+        net.to(dist.device)
+    if cfg.train.compile:
+        from keydance.model.compiled import compile_per_frame
 
-        model = DistributedDataParallel(net, device_ids=[dev.index] if device == "cuda" else None)
-    opt = method.optimizer(net.parameters(), cfg)
-    step, epoch, batch_in_epoch, best, wall = 0, 0, 0, math.inf, 0.0
+        compile_per_frame(net)
+    if not dist.ddp:
+        return net, net
+    from torch.nn.parallel import DistributedDataParallel
+
+    return net, DistributedDataParallel(net, device_ids=[dist.device.index] if dist.device.type == "cuda" else None)
+
+
+@dataclass
+class Progress:
+    """Where training is: saved in every checkpoint, restored on resume."""
+
+    step: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0
+    best: float = math.inf  # best mean validation LRP so far
+    wall: float = 0.0  # seconds trained by the processes before this one
+
+
+def restore(ck: dict | None, opt, path: Path) -> Progress:
+    """The optimiser state, progress and torch RNG of a checkpoint (nothing without one)."""
+    if ck is None:
+        return Progress()
+    if "optimizer" not in ck:
+        raise KeydanceError("this checkpoint has no optimiser state (a slimmed, shipped model); "
+                            "it cannot be resumed", path)
+    opt.load_state_dict(ck["optimizer"])
+    torch.set_rng_state(ck["rng"]["torch"])
+    return Progress(ck["step"], ck["epoch"], ck["curriculum"]["batch_in_epoch"], ck.get("best_val") or math.inf,
+                    ck.get("wall_time_s") or 0.0)
+
+
+def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: bool = False,
+          device: str = "cpu", progress: bool = True, skeleton: str | None = None,
+          family: ModelFamily | None = None) -> dict:
+    """Train (or resume) a run in ``out``; returns a summary. Under torchrun, uses DDP.
+
+    ``family`` defaults to the registry's for ``cfg``'s kind (``keydance.model.registry``)."""
+    family = family or family_of(cfg.to_dict())
+    dist = setup_distributed(device)
+    run, lock, ck = open_run(out, resume, dist)
     if ck is not None:
-        if "optimizer" not in ck:
-            raise KeydanceError("this checkpoint has no optimiser state (a slimmed, shipped model); "
-                                "it cannot be resumed", last_path)
-        opt.load_state_dict(ck["optimizer"])
-        step, epoch, batch_in_epoch = ck["step"], ck["epoch"], ck["curriculum"]["batch_in_epoch"]
-        best = ck.get("best_val") or math.inf
-        wall = ck.get("wall_time_s") or 0.0
-        torch.set_rng_state(ck["rng"]["torch"])
-    cur = Curriculum(tc)
-    per_epoch = tc.batches_per_epoch or max(1, sampler.num_windows(cur.lengths(epoch)[1], tc.window_stride)
-                                            // (tc.batch_size * world))
-    val_windows = validation_windows(val_clips, tc.val_lengths, tc.val_stride, tc.val_max_windows) if rank == 0 else {}
-    val_features = [c.features for c in val_clips]
-    metrics_log = run / "metrics.jsonl"
-    if rank == 0:
-        with atomic_write(run / "config.json", "w") as fh:
-            fh.write(json.dumps(cfg.to_dict(), indent=1))
-        if ck is not None and metrics_log.is_file():
-            # Steps after the checkpoint are replayed: drop their records (and any line a kill cut).
-            keep = []
-            for line in metrics_log.read_text().splitlines():
-                try:
-                    if json.loads(line)["step"] <= step:
-                        keep.append(line)
-                except (ValueError, KeyError):
-                    pass
-            with atomic_write(metrics_log, "w") as fh:
-                fh.write("".join(x + "\n" for x in keep))
+        cfg = family.config_from_dict(ck["config"])
+    set_seed(cfg.train.seed)
+    td = load_training_data(cfg.train, data, run, skeleton, dist)
+    net, model = build_network(family, cfg, td, ck, dist)
+    opt = family.optimizer(net.parameters(), cfg)
+    loop = TrainingLoop(family, cfg, dist, run, td, net, model, opt, restore(ck, opt, run / "checkpoint-last.pt"),
+                        [str(d) for d in data])
+    if dist.main:
+        start_run_logs(run, cfg, None if ck is None else loop.progress.step)
+    loop.run(max_steps, progress)
+    if dist.ddp:
+        import torch.distributed as tdist
 
-    def state(best_val):
-        return dict(
-            model=net.state_dict(), optimizer=opt.state_dict(), config=cfg.to_dict(), skeleton=skel.to_dict(),
-            feature_version=FEATURE_VERSION, step=step, epoch=epoch,
-            curriculum=dict(zip(("min_len", "max_len"), cur.lengths(epoch)), batch_in_epoch=batch_in_epoch,
-                            per_epoch=per_epoch, beta=method.beta(cfg, cur, epoch)),
-            rng=dict(torch=torch.get_rng_state(), numpy_seed=tc.seed), best_val=best_val,
-            data_stats=_control_stats(index), examples=_examples(train_clips, skel, index),
-            wall_time_s=wall + (time.time() - t0), machine=machine(), data=[str(d) for d in data],
-            split={c["name"]: c["split"] for c in index["clips"]},
-        )
-
-    def log_line(rec):
-        if rank == 0:
-            with open(metrics_log, "a") as fh:
-                fh.write(json.dumps(rec) + "\n")
-
-    t0 = time.time()
-    bar = None
-    if rank == 0 and progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=max_steps, initial=step, desc=method.name, unit="step", dynamic_ncols=True)
-    model.train()
-    frames_done, t_rate = 0, time.time()
-    while not cur.done(epoch, step) and (max_steps is None or step < max_steps):
-        min_len, max_len = cur.lengths(epoch)
-        rng = np.random.default_rng([tc.seed, rank, step])
-        length = int(rng.integers(min_len, max_len + 1))
-        length = int(min(length, sampler.lengths.max() - 1))
-        arr = sampler.sample(rng, tc.batch_size, length)
-        batch = to_torch(arr, dev)
-        gen = torch.Generator(device=dev).manual_seed(int(rng.integers(2**62)))
-        beta = method.beta(cfg, cur, epoch)
-        pred = model(batch, beta=beta, generator=gen)
-        losses = method.losses(pred, batch, net, cfg)
-        for name, value in sorted(losses.items(), key=lambda kv: kv[0] == "total"):  # name a term first
-            if not torch.isfinite(value):
-                raise KeydanceError(f"training stopped: loss term {name!r} is not finite at step {step + 1}; "
-                                    f"the last good checkpoint is kept", last_path)
-        opt.zero_grad(set_to_none=True)
-        for group in opt.param_groups:
-            group["lr"] = cur.lr(step)
-        losses["total"].backward()
-        if tc.grad_clip:
-            torch.nn.utils.clip_grad_norm_(net.parameters(), tc.grad_clip)
-        opt.step()
-        step += 1
-        batch_in_epoch += 1
-        frames_done += tc.batch_size * length * world
-        if step % tc.log_every == 0 or step == 1:
-            rate = frames_done / max(time.time() - t_rate, 1e-9)
-            rec = dict(step=step, epoch=epoch, length=length, beta=round(beta, 4),
-                       frames_per_s=round(rate, 1), **{k: round(float(v.detach()), 6) for k, v in losses.items()})
-            log_line(rec)
-            frames_done, t_rate = 0, time.time()
-            if bar is not None:
-                bar.set_postfix(loss=f"{float(losses['total']):.3f}", ep=epoch, len=length, fps=f"{rate:.0f}")
-        if bar is not None:
-            bar.update(1)
-        epoch_end = batch_in_epoch >= per_epoch
-        if epoch_end:
-            epoch += 1
-            batch_in_epoch = 0
-        if (step % tc.val_every == 0) if tc.val_every else epoch_end:
-            val = validate(net, skel, val_features, val_windows, dev) if rank == 0 and val_windows else None
-            if val is not None:
-                log_line(dict(step=step, epoch=epoch - int(epoch_end), wall_s=round(wall + time.time() - t0, 1),
-                              validation={str(k): v for k, v in val.items()}))
-            if rank == 0:
-                improved = val is not None and val["mean_LRP"] < best
-                best = val["mean_LRP"] if improved else best
-                save_checkpoint(state(best), last_path)
-                if improved:
-                    save_checkpoint(state(best), best_path)
-        elif step % tc.checkpoint_every == 0 and rank == 0:
-            save_checkpoint(state(best), last_path)
-    if rank == 0:
-        save_checkpoint(state(best), last_path)
-        if not best_path.exists():
-            save_checkpoint(state(best), best_path)
-    if bar is not None:
-        bar.close()
-    if ddp:
-        import torch.distributed as dist
-
-        dist.barrier()
-        dist.destroy_process_group()
+        tdist.barrier()
+        tdist.destroy_process_group()
     if lock is not None:
         lock.close()
-    return dict(step=step, epoch=epoch, best_val=best, run=str(run))
+    p = loop.progress
+    return {"step": p.step, "epoch": p.epoch, "best_val": p.best, "run": str(run)}
 
 
-def hold_run_lock(run: Path):
-    """Hold RUN/.lock for as long as this process lives (an fcntl lock, so a killed run leaves
-    nothing that blocks the next); a second run on the same folder stops at once, naming the
-    process that holds it. Returns the open lock file (keep it referenced)."""
-    import fcntl
-    import socket
+class TrainingLoop:
+    """The steps of one training process, with logging, validation and checkpoints (rank 0)."""
 
-    fh = open(run / ".lock", "a+")
-    try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        fh.seek(0)
-        holder = fh.read().strip() or "another process"
-        fh.close()
-        raise KeydanceError(f"another training run holds this run folder ({holder}); wait for it or stop it", run) from None
-    fh.seek(0)
-    fh.truncate()
-    fh.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
-    fh.flush()
-    return fh
+    def __init__(self, family: ModelFamily, cfg, dist: Distributed, run: Path, data: TrainingData, net, model, opt,
+                 progress: Progress, data_paths: list[str]):
+        self.family, self.cfg, self.dist, self.data = family, cfg, dist, data
+        self.net, self.model, self.opt, self.progress = net, model, opt, progress
+        self.data_paths = data_paths
+        self.last_path, self.best_path = run / "checkpoint-last.pt", run / "checkpoint-best.pt"
+        self.metrics_log = run / "metrics.jsonl"
+        tc = cfg.train
+        self.curriculum = Curriculum(tc)
+        self.per_epoch = tc.batches_per_epoch or max(1, data.sampler.num_windows(
+            self.curriculum.lengths(progress.epoch)[1], tc.window_stride) // (tc.batch_size * dist.world))
+        self.val_windows = (validation_windows(data.val_clips, tc.val_lengths, tc.val_stride, tc.val_max_windows)
+                            if dist.main else {})
+        self.val_features = [c.features for c in data.val_clips]
+        self.t0 = self.t_rate = time.time()  # start of this process's training; of the current rate count
+        self.frames_done = 0
+        self.bar = None  # the progress bar (rank 0, when asked for)
+
+    def checkpoint(self) -> dict:
+        """Everything a checkpoint holds: weights, optimiser, config, skeleton, progress,
+        RNG, data statistics, the demo's example clip, the split."""
+        p, tc, index, cur = self.progress, self.cfg.train, self.data.index, self.curriculum
+        curriculum = dict(zip(("min_len", "max_len"), cur.lengths(p.epoch)))
+        curriculum.update(batch_in_epoch=p.batch_in_epoch, per_epoch=self.per_epoch,
+                          beta=self.family.beta(self.cfg, cur, p.epoch))
+        return {
+            "model": self.net.state_dict(), "optimizer": self.opt.state_dict(), "config": self.cfg.to_dict(),
+            "skeleton": self.data.skeleton.to_dict(), "feature_version": FEATURE_VERSION,
+            "step": p.step, "epoch": p.epoch, "curriculum": curriculum,
+            "rng": {"torch": torch.get_rng_state(), "numpy_seed": tc.seed}, "best_val": p.best,
+            "data_stats": _control_stats(index),
+            "examples": _examples(self.data.train_clips, self.data.skeleton, index),
+            "wall_time_s": self.wall_s(), "machine": machine(), "data": self.data_paths,
+            "split": {c["name"]: c["split"] for c in index["clips"]},
+        }
+
+    def wall_s(self) -> float:
+        return self.progress.wall + (time.time() - self.t0)
+
+    def log_line(self, rec: dict) -> None:
+        if self.dist.main:
+            with open(self.metrics_log, "a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+
+    def run(self, max_steps: int | None, progress: bool) -> None:
+        """Train until the curriculum (or step budget) ends or ``max_steps``; save the last checkpoint."""
+        p = self.progress
+        self.t0 = time.time()
+        if self.dist.main and progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=max_steps, initial=p.step, desc=self.family.label, unit="step", dynamic_ncols=True)
+        self.model.train()
+        self.frames_done, self.t_rate = 0, time.time()
+        while not self.curriculum.done(p.epoch, p.step) and (max_steps is None or p.step < max_steps):
+            length, beta, losses = self.step()
+            self.after_step(length, beta, losses)
+        if self.dist.main:
+            self.save(best=not self.best_path.exists())
+        if self.bar is not None:
+            self.bar.close()
+
+    def step(self) -> tuple[int, float, dict]:
+        """One optimiser step on a batch drawn from (seed, rank, step) alone: (length, beta, losses)."""
+        p, tc, cfg, dev = self.progress, self.cfg.train, self.cfg, self.dist.device
+        min_len, max_len = self.curriculum.lengths(p.epoch)
+        rng = np.random.default_rng([tc.seed, self.dist.rank, p.step])
+        length = int(rng.integers(min_len, max_len + 1))
+        length = int(min(length, self.data.sampler.lengths.max() - 1))
+        batch = to_torch(self.data.sampler.sample(rng, tc.batch_size, length), dev)
+        gen = torch.Generator(device=dev).manual_seed(int(rng.integers(2**62)))
+        beta = self.family.beta(cfg, self.curriculum, p.epoch)
+        pred = self.model(batch, beta=beta, generator=gen)
+        losses = self.family.losses(pred, batch, self.net, cfg)
+        for name, value in sorted(losses.items(), key=lambda kv: kv[0] == "total"):  # name a term first
+            if not torch.isfinite(value):
+                raise KeydanceError(f"training stopped: loss term {name!r} is not finite at step {p.step + 1}; "
+                                    f"the last good checkpoint is kept", self.last_path)
+        self.opt.zero_grad(set_to_none=True)
+        for group in self.opt.param_groups:
+            group["lr"] = self.curriculum.lr(p.step)
+        losses["total"].backward()
+        if tc.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), tc.grad_clip)
+        self.opt.step()
+        p.step += 1
+        p.batch_in_epoch += 1
+        return length, beta, losses
+
+    def after_step(self, length: int, beta: float, losses: dict) -> None:
+        """Log, count the epoch, then validate and checkpoint when due."""
+        p, tc = self.progress, self.cfg.train
+        self.frames_done += tc.batch_size * length * self.dist.world
+        if p.step % tc.log_every == 0 or p.step == 1:
+            rate = self.frames_done / max(time.time() - self.t_rate, 1e-9)
+            self.log_line(dict(step=p.step, epoch=p.epoch, length=length, beta=round(beta, 4),
+                               frames_per_s=round(rate, 1),
+                               **{k: round(float(v.detach()), 6) for k, v in losses.items()}))
+            self.frames_done, self.t_rate = 0, time.time()
+            if self.bar is not None:
+                self.bar.set_postfix(loss=f"{float(losses['total']):.3f}", ep=p.epoch, len=length, fps=f"{rate:.0f}")
+        if self.bar is not None:
+            self.bar.update(1)
+        epoch_end = p.batch_in_epoch >= self.per_epoch
+        if epoch_end:
+            p.epoch += 1
+            p.batch_in_epoch = 0
+        if (p.step % tc.val_every == 0) if tc.val_every else epoch_end:
+            self.validate(epoch_end)
+        elif p.step % tc.checkpoint_every == 0 and self.dist.main:
+            self.save()
+
+    def validate(self, epoch_end: bool) -> None:
+        """Validate (rank 0, when there are validation clips), log it, save last (and best)."""
+        p = self.progress
+        val = None
+        if self.dist.main and self.val_windows:
+            val = validate(self.net, self.data.skeleton, self.val_features, self.val_windows, self.dist.device)
+        if val is not None:
+            self.log_line({"step": p.step, "epoch": p.epoch - int(epoch_end), "wall_s": round(self.wall_s(), 1),
+                           "validation": {str(k): v for k, v in val.items()}})
+        if self.dist.main:
+            improved = val is not None and val["mean_LRP"] < p.best
+            p.best = val["mean_LRP"] if improved else p.best
+            self.save(best=improved)
+
+    def save(self, best: bool = False) -> None:
+        """RUN/checkpoint-last.pt, and with ``best`` RUN/checkpoint-best.pt too."""
+        state = self.checkpoint()
+        save_checkpoint(state, self.last_path)
+        if best:
+            save_checkpoint(state, self.best_path)
 
 
 def _control_stats(index: dict) -> dict:
@@ -386,4 +378,4 @@ def _examples(clips, skel: Skeleton, index: dict, frames: int = 300) -> dict:
     pos = positions_from_features(f.root_position[:n].astype(np.float64), f.facing_angle[:n].astype(np.float64),
                                   f.local_positions[:n].astype(np.float64), skel.root_index)
     fps = next((float(e["fps"]) for e in index["clips"] if e["name"] == c.name and "fps" in e), 30.0)
-    return dict(name=c.name, positions=torch.tensor(pos, dtype=torch.float32), fps=fps)
+    return {"name": c.name, "positions": torch.tensor(pos, dtype=torch.float32), "fps": fps}

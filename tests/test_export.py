@@ -49,7 +49,7 @@ def _world_positions_bvhio(path, names):
 
 
 def test_bvh_round_trip_through_bvhio(tiny_cyprus, clip, tmp_path):
-    from keydance.evaluate.metrics import bone_lengths
+    from keydance.kinematics import bone_lengths
     from keydance.synthesis.pipeline import synthesize
 
     frames = [100, 130, 170]
@@ -96,7 +96,7 @@ def test_npz_and_json_layouts(tiny_cyprus, clip, tmp_path):
 
 def test_bvh_refused_for_a_points_skeleton(tmp_path):
     from keydance.skeleton import get_skeleton
-    from keydance.synthesis.pipeline import check_output
+    from keydance.synthesis.export import check_output
 
     with pytest.raises(KeydanceError, match="positions only"):
         check_output(tmp_path / "dance.bvh", get_skeleton("melody"))
@@ -124,8 +124,9 @@ def test_ik_reproduces_a_clip(clip):
 
 
 def test_foot_lock_on_a_clip(clip):
-    from keydance.evaluate.metrics import bone_lengths, contact_labels
-    from keydance.synthesis.ik import foot_lock, foot_skating
+    from keydance.kinematics import bone_lengths, foot_skating
+    from keydance.kinematics import foot_contacts as contact_labels
+    from keydance.synthesis.ik import foot_lock
 
     skel = clip.skeleton
     pos = clip.select(skel.joints)[100:171]

@@ -9,9 +9,9 @@ from conftest import CYPRUS_23, MELODY, needs_data
 
 def _transitions(path, N, count, predict=None):
     from keydance.baselines.interpolation import predict as interpolate
-    from keydance.evaluate.metrics import velocity_factors_of
     from keydance.evaluate.protocol import window_starts
     from keydance.io import load_motion
+    from keydance.kinematics import velocity_factors_of
 
     m = load_motion(path)
     sk = m.skeleton
@@ -25,7 +25,8 @@ def _transitions(path, N, count, predict=None):
 @needs_data
 @pytest.mark.parametrize("path", [MELODY / "DANCE_C_2", CYPRUS_23 / "Sophie_Sad.bvh"], ids=["melody", "cyprus"])
 def test_following_meets_the_factors_and_keeps_the_rest(path):
-    from keydance.evaluate.metrics import transition_metrics, velocity_factors_of
+    from keydance.evaluate.metrics import transition_metrics
+    from keydance.kinematics import velocity_factors_of
     from keydance.synthesis.follow import follow_factors
 
     m, sk, k1, gt, pred, target = _transitions(path, 40, 12)
@@ -46,7 +47,7 @@ def test_following_meets_the_factors_and_keeps_the_rest(path):
 
 @needs_data
 def test_slower_and_faster_controls_give_slower_and_faster_motion():
-    from keydance.evaluate.metrics import velocity_factors_of
+    from keydance.kinematics import velocity_factors_of
     from keydance.synthesis.follow import follow_factors
 
     m, sk, k1, gt, pred, target = _transitions(MELODY / "DANCE_W_11", 40, 8)
@@ -74,7 +75,7 @@ def test_short_transitions_and_zero_iterations_are_returned_as_they_are():
 def test_hand_written_gradient_matches_torch_autograd():
     import torch
 
-    from keydance.evaluate.metrics import contact_labels
+    from keydance.kinematics import foot_contacts as contact_labels
     from keydance.skeleton import get_skeleton
     from keydance.synthesis.follow import objective_and_gradient
 

@@ -89,8 +89,8 @@ def test_bad_requests_are_one_line_errors(tmp_path):
 def test_follow_switch_through_inbetween(tmp_path):
     """The default model output follows the clip's velocity factors more closely than
     --no-follow does, and interpolation+follow more closely than interpolation; keys stay exact."""
-    from keydance.evaluate.metrics import velocity_factors_of
     from keydance.io import load_motion
+    from keydance.kinematics import velocity_factors_of
 
     clip = MELODY / "DANCE_W_11"
     motion = load_motion(clip)

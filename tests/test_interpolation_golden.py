@@ -10,7 +10,8 @@ import pytest
 
 from keydance.baselines.interpolation import interpolate, interpolate_batch, predict, slerp_xyzw
 from keydance.errors import KeydanceError
-from keydance.evaluate.protocol import LENGTHS, evaluate_method, format_markdown, to_json, window_starts
+from keydance.evaluate.protocol import LENGTHS, evaluate_method, window_starts
+from keydance.evaluate.report import format_markdown, to_json
 from keydance.motion import Motion
 from keydance.rotations import euler_to_quat_xyzw
 from keydance.skeleton import get_skeleton

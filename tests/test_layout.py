@@ -6,9 +6,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
-
-from conftest import MELODY, REPO, needs_data
+from conftest import REPO, needs_data
 
 PACKAGE = REPO / "keydance"
 

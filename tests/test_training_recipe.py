@@ -163,3 +163,50 @@ def tiny_config_path(tmp_path):
     p = tmp_path / "tiny.json"
     p.write_text(json.dumps(TINY))
     return p
+
+
+def test_cosine_can_start_late():
+    c = TrainConfig(lr=1e-3, steps=200, lr_schedule="cosine", decay_start=100, lr_final=0.1)
+    cur = train_mod.Curriculum(c)
+    assert cur.lr(0) == cur.lr(99) == cur.lr(100) == 1e-3
+    assert cur.lr(150) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))
+    assert cur.lr(200) == pytest.approx(1e-4)
+
+
+def test_vfac_unit_weighs_the_factor_loss():
+    skel = get_skeleton("melody")
+    mc = ModelConfig(enc_hidden=(32, 16), dec_hidden=(32, 16), lstm_hidden=16, tf_heads=2, tf_head_dim=8, tf_ff=16,
+                     ctrl_out=16)
+    torch.manual_seed(0)
+    net = KeydanceNet(mc, skel)
+    batch = _random_batch(skel, 4, 9)
+    pred = net(batch)
+    cfg = build_config("cpu").loss
+    ten = compute_losses(pred, batch, net, cfg, batch["bones"])["vfac"]
+    cfg.vfac_unit = 1.0
+    one = compute_losses(pred, batch, net, cfg, batch["bones"])["vfac"]
+    assert float(one) == pytest.approx(100 * float(ten), rel=1e-5)
+
+
+def test_compiled_step_gives_the_eager_loss():
+    from keydance.model.compiled import compile_per_frame
+
+    skel = get_skeleton("melody")
+    mc = ModelConfig(enc_hidden=(32, 16), dec_hidden=(32, 16), lstm_hidden=16, tf_heads=2, tf_head_dim=8, tf_ff=16,
+                     ctrl_out=16, interp_prior=True)
+    loss_cfg = build_config("cpu").loss
+    out = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        net = KeydanceNet(mc, skel)
+        keys = set(net.state_dict())
+        if compiled:
+            compile_per_frame(net)
+            assert set(net.state_dict()) == keys  # the checkpoint format stays
+        batch = _random_batch(skel, 3, 6)
+        pred = net(batch, beta=0.5, generator=torch.Generator().manual_seed(3))
+        loss = compute_losses(pred, batch, net, loss_cfg, batch["bones"])["total"]
+        loss.backward()
+        out.append((float(loss.detach()), net.state_encoder[0].weight.grad.clone()))
+    assert out[1][0] == pytest.approx(out[0][0], rel=1e-5)
+    assert torch.allclose(out[0][1], out[1][1], rtol=1e-4, atol=1e-6)

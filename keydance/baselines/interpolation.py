@@ -9,8 +9,8 @@ trajectory at every frame (the controls are the ground truth's). For skeletons w
 root is the tree root (cyprus) this is the same as using the true root translation.
 
 Position-only data: the root-relative positions in the facing frame are interpolated linearly,
-the facing angle along the shortest arc, the root is the clip's own, and the pose is turned back
-into global positions.
+the facing angle along the shortest arc (``kinematics.interpolate_pose``), the root is the clip's
+own, and the pose is turned back into global positions.
 
 Output frames are k1..k1+N inclusive (N + 1 frames; the two ends are the keyframes), joints in
 ``skeleton.joints`` order, global cm.
@@ -24,6 +24,7 @@ import numpy as np
 
 from keydance.errors import KeydanceError
 from keydance.features import compute_features, positions_from_features
+from keydance.kinematics import interpolate_pose
 from keydance.motion import Motion, forward_kinematics
 from keydance.skeleton import Skeleton
 
@@ -83,11 +84,9 @@ def interpolate_batch(motion: Motion, k1: Sequence[int] | np.ndarray, length: in
         pos = pos.reshape(B, length + 1, J, 3)[:, :, idx]  # (B, N+1, Js, 3)
         return pos + (gt[frames, r] - pos[:, :, r])[:, :, None]
     feats = compute_features(gt, skel)
-    a = alpha[None, :, None, None]
-    local = (1 - a) * feats.local_positions[k1][:, None] + a * feats.local_positions[k2][:, None]
-    o1, o2 = feats.facing_angle[k1], feats.facing_angle[k2]
-    delta = np.angle(np.exp(1j * (o2 - o1)))  # shortest arc, in (-pi, pi]
-    facing = o1[:, None] + alpha[None] * delta[:, None]  # (B, N+1)
+    local, facing = interpolate_pose(feats.local_positions[k1][:, None], feats.local_positions[k2][:, None],
+                                     feats.facing_angle[k1][:, None], feats.facing_angle[k2][:, None],
+                                     alpha[None])  # (B, N+1, J-1, 3), (B, N+1)
     return positions_from_features(feats.root_position[frames], facing, local, r)
 
 

@@ -1,51 +1,22 @@
 """Harvey et al. 2020, "Robust Motion In-betweening" (RMI), retrained on keydance's features: the
-learned baseline of SPEC section 7 (the "Harvey et al." row of Pan et al.'s Table 1).
+learned baseline of SPEC section 7. Registers the model family "rmi" (``keydance.model.registry``)
+when imported.
 
-The architecture is the paper's (its section 3), on our position features instead of joint
-quaternions. Everything is in the transition's canonical frame (``keydance.data.windows``); per step
-t -> t+1 (i = t - k1, tta = k2 - t frames to the target):
+``RMINet`` maps canonical-frame batches (``keydance.data.windows``) to frames k1+1..k2 with the
+same forward contract as ``KeydanceNet``; per step t -> t+1 (tta = k2 - t):
 
-  state encoder  (FC 512, FC 256)  <- p^b_t (root-relative positions, facing frame), root velocity,
-                                      (cos, sin) facing, contacts c_t
-  offset encoder (FC 512, FC 256)  <- keyframe k2 minus the current state: p^b, root position,
-                                      (cos, sin) facing
-  target encoder (FC 512, FC 256)  <- keyframe k2: p^b, (cos, sin) facing
-  z_tta (sinusoidal, tta clamped at tta_max = 30)          added to all three embeddings
-  z_target ~ N(0, sigma_target^2 = 0.5^2), once per sequence,
-      times lambda_target(tta)                             added to [offset, target] embeddings
-  LSTM (one layer, 1024)           <- [state, offset, target] embeddings
-  decoder (FC 512, FC 256, out)    -> offsets from the current frame: p^b, root velocity, facing;
-                                      contact logits
+  state, offset, target encoders (FC, FC)  <- current state, keyframe k2 minus it, keyframe k2
+  + z_tta (sinusoidal, clamped at tta_max); + lambda_target(tta) z_target on [offset, target]
+  LSTM (one layer)                         <- the three embeddings
+  decoder (FC, FC, out)                    -> ``keydance.model.layout.rmi_out``: offsets from the
+                                              current frame (p^b, root velocity, facing), contact logits
 
-lambda_target follows the paper's schedule: 0 within T_zero = 5 frames of the target, 1 from
-T_max = 30 frames away, linear in between; the noise is off in eval mode.
-
-Choices and simplifications against the paper, all deliberate:
-
-- No adversarial critics (the paper's short/long sliding-window discriminators and LSGAN loss):
-  only the reconstruction losses are trained. Pan et al. do not say which variant their Harvey
-  row is; the critics mostly buy realism, not the position error SPEC 7 scores, and leaving them
-  out keeps the step cost comparable with the main model's.
-- Positions only: our data have no joint rotations, so the quaternion loss L_quat and the
-  forward-kinematics step do not apply. The losses are L1 on global positions (via the same
-  ``to_global`` as ``KeydanceNet``), L1 on the root position and L1 on contacts, weights 1.
-- Keyframe k1 (with its velocity from frame k1-1) is the only past context; the paper warms the
-  LSTM up on 10 seed frames, which our two-keyframe task does not have.
-- No trajectory control: RMI predicts its own root (as in Pan et al.'s comparison, where only
-  methods that take a trajectory get one). The network reads only frames 0 and N of the batch
-  (and frames 1..N-1 when scheduled sampling is switched on), never the control trajectory or
-  velocity factors.
-- The activation is the paper's PLU (piecewise linear unit); ``activation = "prelu"`` swaps in
-  PReLU. The optimiser is the paper's AMSGrad (lr 1e-3, betas 0.5 / 0.9).
-- Training reuses the main model's curriculum, batch size, epoch length and step semantics
-  (``--max-steps``) so budgets can be matched; RMI is trained on its own outputs throughout
-  (no scheduled sampling) unless ``optim.scheduled_sampling`` is set, which then follows the
-  main model's beta schedule. Single process (no DDP).
+The architecture, and every choice against the paper (no critics, positions only, no
+trajectory control, PLU, AMSGrad, the shared curriculum): docs/rmi.md.
 """
 
 from __future__ import annotations
 
-import logging
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -53,15 +24,16 @@ import torch
 from torch import nn
 
 from keydance.errors import KeydanceError
+from keydance.inference import model_predict_fn
 from keydance.model.config import TrainConfig, _apply, read_overrides
 from keydance.model.config import preset as _main_preset
-from keydance.model.network import copy_stats, local_to_global, register_stats
+from keydance.model.layers import POSE_STATS, CanonicalNet, mlp, scheduled_sampling
+from keydance.model.layout import rmi_out
+from keydance.model.registry import ModelFamily, build_from_checkpoint, register
 from keydance.skeleton import Skeleton
-
-log = logging.getLogger(__name__)
+from keydance.train import train
 
 KIND = "rmi"
-STAT_KEYS = ("local_mean", "local_std", "dlocal_std", "root_std", "droot_std", "dfacing_std")
 
 
 # ----- configuration -----
@@ -107,7 +79,7 @@ class RMIConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "RMIConfig":
+    def from_dict(cls, d: dict) -> RMIConfig:
         if d.get("kind", KIND) != KIND:
             raise KeydanceError(f"not an RMI config (kind {d.get('kind')!r})")
         cfg = cls()
@@ -161,53 +133,37 @@ class PLU(nn.Module):
 
 
 def _mlp(sizes: list[int], activation: str) -> nn.Sequential:
-    """FC layers, each followed by the activation."""
+    """FC layers, each followed by the activation ("plu" or "prelu")."""
     if activation not in ("plu", "prelu"):
         raise KeydanceError(f"unknown activation {activation!r}; choose plu or prelu")
-    layers: list[nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(a, b), PLU() if activation == "plu" else nn.PReLU()]
-    return nn.Sequential(*layers)
+    return mlp(sizes, activation=PLU if activation == "plu" else nn.PReLU)
 
 
-class RMINet(nn.Module):
+class RMINet(CanonicalNet):
     """RMI on canonical-frame batches; same forward contract as ``KeydanceNet``."""
 
+    stat_keys = POSE_STATS
+
     def __init__(self, cfg: RMIModelConfig, skeleton: Skeleton):
-        super().__init__()
+        super().__init__(skeleton)
         self.cfg = cfg
-        J = skeleton.num_joints
-        self.J = J
-        self.root_index = skeleton.root_index
-        register_stats(self, self._stat_shapes())
+        self.register_stats()
         e1, e2 = cfg.enc_hidden
         if e2 % 2:
             raise KeydanceError(f"model.enc_hidden[1] must be even (time-to-arrival embedding), got {e2}")
         d1, d2 = cfg.dec_hidden
-        H = cfg.lstm_hidden
-        self.pose_dim = (J - 1) * 3
-        P = self.pose_dim
-        self.state_encoder = _mlp([P + 3 + 2 + 4, e1, e2], cfg.activation)
+        self.pose_dim = P = (self.J - 1) * 3
+        contacts = len(skeleton.contacts)
+        self.state_encoder = _mlp([P + 3 + 2 + contacts, e1, e2], cfg.activation)
         self.offset_encoder = _mlp([P + 3 + 2, e1, e2], cfg.activation)
         self.target_encoder = _mlp([P + 2, e1, e2], cfg.activation)
         # 1 / basis^(2i / d) for the (sin, cos) pairs of z_tta.
         inv_freq = cfg.tta_basis ** (-torch.arange(0, e2, 2, dtype=torch.float32) / e2)
         self.register_buffer("tta_inv_freq", inv_freq, persistent=False)
-        self.lstm = nn.LSTMCell(3 * e2, H)
-        self.out_dim = P + 3 + 1 + 4  # p^b offset, root velocity, facing offset, contact logits
-        self.decoder = nn.Sequential(_mlp([H, d1, d2], cfg.activation), nn.Linear(d2, self.out_dim))
-
-    def _stat_shapes(self) -> dict[str, tuple]:
-        J = self.J
-        return dict(local_mean=(J - 1, 3), local_std=(J - 1, 3), dlocal_std=(J - 1, 3), root_std=(3,),
-                    droot_std=(3,), dfacing_std=(1,))
-
-    def set_stats(self, stats: dict) -> None:
-        copy_stats(self, stats, STAT_KEYS)
-
-    def to_global(self, local: torch.Tensor, root: torch.Tensor, facing: torch.Tensor) -> torch.Tensor:
-        """(..., J-1, 3), (..., 3), (...,) -> (..., J, 3); the convention of ``KeydanceNet.to_global``."""
-        return local_to_global(local, root, facing, self.root_index)
+        self.lstm = nn.LSTMCell(3 * e2, cfg.lstm_hidden)
+        self.layout = rmi_out(skeleton)
+        self.out_dim = self.layout.width
+        self.decoder = nn.Sequential(_mlp([cfg.lstm_hidden, d1, d2], cfg.activation), nn.Linear(d2, self.out_dim))
 
     # ----- the two additive modifiers -----
     def tta_embedding(self, tta: torch.Tensor) -> torch.Tensor:
@@ -232,6 +188,29 @@ class RMINet(nn.Module):
         return self.noise_scale(tta.to(dev))[None, :, None] * z[:, None, :]
 
     # ----- the rollout -----
+    def _norm_pose(self, p: torch.Tensor) -> torch.Tensor:
+        return ((p - self.local_mean) / self.local_std).flatten(-2)
+
+    def _step(self, cur: dict, target: dict, z: torch.Tensor, z_target: torch.Tensor, hc: tuple) -> tuple[dict, tuple]:
+        """One frame on: cur (local, root, facing, contacts, root_vel of frame t), target
+        (local, root, cos_sin, h of keyframe k2), z (e2,) z_tta, z_target (B, 2 e2) ->
+        (frame t+1 with its contact_logits, the LSTM's (h, c))."""
+        cs = _cos_sin(cur["facing"])
+        h_state = self.state_encoder(torch.cat([self._norm_pose(cur["local"]), cur["root_vel"] / self.droot_std,
+                                                cs, cur["contacts"]], -1))
+        offset = [((target["local"] - cur["local"]) / self.local_std).flatten(-2),
+                  (target["root"] - cur["root"]) / self.root_std, target["cos_sin"] - cs]
+        h_offset = self.offset_encoder(torch.cat(offset, -1))
+        x = torch.cat([h_state + z, torch.cat([h_offset + z, target["h"] + z], -1) + z_target], -1)
+        hc = self.lstm(x, hc)
+        y = self.layout.split(self.decoder(hc[0]))
+        root_vel = y["root_vel"] * self.droot_std
+        nxt = {"local": cur["local"] + y["local"] * self.dlocal_std, "root": cur["root"] + root_vel,
+               "facing": cur["facing"] + y["facing"] * self.dfacing_std[0],
+               "contacts": torch.sigmoid(y["contact_logits"]), "root_vel": root_vel,
+               "contact_logits": y["contact_logits"]}
+        return nxt, hc
+
     def forward(self, batch: dict[str, torch.Tensor], beta: float = 0.0,
                 generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """Generate frames k1+1..k2 of a batch of transitions.
@@ -243,61 +222,34 @@ class RMINet(nn.Module):
         Returns (B, N, ...) for frames 1..N: local, root, facing, contacts, contact_logits, root_vel,
         positions (global, canonical frame).
         """
-        local, root, facing = batch["local"], batch["root"], batch["facing"]
-        contacts, vel = batch["contacts"], batch["vel"]
-        B, N1 = root.shape[:2]
-        N = N1 - 1
-        dev = root.device
-        P, r = self.pose_dim, self.root_index
-
-        def norm_pose(p):
-            return ((p - self.local_mean) / self.local_std).flatten(-2)
-
-        def cos_sin(f):
-            return torch.stack([torch.cos(f), torch.sin(f)], -1)
-
-        tgt_local, tgt_root, tgt_cs = local[:, N], root[:, N], cos_sin(facing[:, N])
-        tta = (N - torch.arange(N, device=dev)).float()  # (N,) frames from the current frame to k2
+        frames = {k: batch[k] for k in ("local", "root", "facing", "contacts")}
+        frames["root_vel"] = batch["vel"][:, :, self.root_index]
+        B, N = frames["root"].shape[0], frames["root"].shape[1] - 1
+        target = {"local": frames["local"][:, N], "root": frames["root"][:, N],
+                  "cos_sin": _cos_sin(frames["facing"][:, N])}
+        target["h"] = self.target_encoder(torch.cat([self._norm_pose(target["local"]), target["cos_sin"]], -1))
+        tta = (N - torch.arange(N, device=frames["root"].device)).float()  # (N,) frames from the current one to k2
         z_tta = self.tta_embedding(tta)  # (N, e2)
         z_target = self.target_noise(B, tta, generator)  # (B, N, 2 e2)
-        h_target = self.target_encoder(torch.cat([norm_pose(tgt_local), tgt_cs], -1))  # (B, e2)
-
-        H = self.cfg.lstm_hidden
-        h = c = root.new_zeros(B, H)
-        cur = dict(local=local[:, 0], root=root[:, 0], facing=facing[:, 0], contacts=contacts[:, 0],
-                   root_vel=vel[:, 0, r])
+        zeros = frames["root"].new_zeros(B, self.cfg.lstm_hidden)
+        hc = (zeros, zeros)
+        cur = {k: v[:, 0] for k, v in frames.items()}
         outs = {k: [] for k in ("local", "root", "facing", "contacts", "contact_logits", "root_vel")}
         for i in range(N):
-            cs = cos_sin(cur["facing"])
-            h_state = self.state_encoder(torch.cat([norm_pose(cur["local"]), cur["root_vel"] / self.droot_std,
-                                                    cs, cur["contacts"]], -1))
-            offset = [((tgt_local - cur["local"]) / self.local_std).flatten(-2),
-                      (tgt_root - cur["root"]) / self.root_std, tgt_cs - cs]
-            h_offset = self.offset_encoder(torch.cat(offset, -1))
-            z = z_tta[i]
-            x = torch.cat([h_state + z, torch.cat([h_offset + z, h_target + z], -1) + z_target[:, i]], -1)
-            h, c = self.lstm(x, (h, c))
-            y = self.decoder(h)
-            root_vel = y[:, P:P + 3] * self.droot_std
-            logits = y[:, P + 4:]
-            nxt = dict(local=cur["local"] + y[:, :P].reshape(B, self.J - 1, 3) * self.dlocal_std,
-                       root=cur["root"] + root_vel, facing=cur["facing"] + y[:, P + 3] * self.dfacing_std[0],
-                       contacts=torch.sigmoid(logits), root_vel=root_vel)
-            for k in ("local", "root", "facing", "contacts", "root_vel"):
-                outs[k].append(nxt[k])
-            outs["contact_logits"].append(logits)
+            nxt, hc = self._step(cur, target, z_tta[i], z_target[:, i], hc)
+            for k, seq in outs.items():
+                seq.append(nxt[k])
+            cur = {k: nxt[k] for k in frames}
             if beta > 0.0 and i + 1 < N:
-                use = torch.rand(B, device=dev, generator=generator) < beta
-                m = use.float()
-                nxt = dict(local=torch.where(use[:, None, None], local[:, i + 1], nxt["local"]),
-                           root=torch.where(use[:, None], root[:, i + 1], nxt["root"]),
-                           facing=torch.where(use, facing[:, i + 1], nxt["facing"]),
-                           contacts=m[:, None] * contacts[:, i + 1] + (1 - m[:, None]) * nxt["contacts"],
-                           root_vel=torch.where(use[:, None], vel[:, i + 1, r], nxt["root_vel"]))
-            cur = nxt
+                cur = scheduled_sampling(cur, {k: v[:, i + 1] for k, v in frames.items()}, beta, generator)
         res = {k: torch.stack(v, 1) for k, v in outs.items()}
         res["positions"] = self.to_global(res["local"], res["root"], res["facing"])  # (B, N, J, 3)
         return res
+
+
+def _cos_sin(facing: torch.Tensor) -> torch.Tensor:
+    """(...,) rad -> (..., 2)."""
+    return torch.stack([torch.cos(facing), torch.sin(facing)], -1)
 
 
 def rmi_losses(pred: dict, batch: dict, model: RMINet, cfg: RMILossConfig) -> dict:
@@ -311,26 +263,24 @@ def rmi_losses(pred: dict, batch: dict, model: RMINet, cfg: RMILossConfig) -> di
     root = (pred["root"] - batch["root"][:, 1:]).abs().sum(-1).mean() / u
     contacts = (pred["contacts"] - batch["contacts"][:, 1:]).abs().sum(-1).mean()
     total = cfg.w_pos * pos + cfg.w_root * root + cfg.w_contacts * contacts
-    return dict(total=total, pos=pos, root=root, contacts=contacts)
+    return {"total": total, "pos": pos, "root": root, "contacts": contacts}
 
 
 # ----- training -----
 
-def _rmi_optimizer(params, cfg: "RMIConfig"):
+def _rmi_optimizer(params, cfg: RMIConfig):
     return torch.optim.Adam(params, lr=cfg.train.lr, betas=tuple(cfg.optim.betas), amsgrad=cfg.optim.amsgrad)
 
 
-def _method():
-    from keydance.train import Method
-
-    return Method(
-        config_from_dict=RMIConfig.from_dict,
-        build_net=lambda cfg, skel: RMINet(cfg.model, skel),
-        optimizer=_rmi_optimizer,
-        losses=lambda pred, batch, net, cfg: rmi_losses(pred, batch, net, cfg.loss),
-        beta=lambda cfg, cur, epoch: cur.beta(epoch) if cfg.optim.scheduled_sampling else 0.0,
-        name="train rmi",
-    )
+RMI = register(ModelFamily(
+    kind=KIND,
+    config_from_dict=RMIConfig.from_dict,
+    build_net=lambda cfg, skel: RMINet(cfg.model, skel),
+    optimizer=_rmi_optimizer,
+    losses=lambda pred, batch, net, cfg: rmi_losses(pred, batch, net, cfg.loss),
+    beta=lambda cfg, cur, epoch: cur.beta(epoch) if cfg.optim.scheduled_sampling else 0.0,
+    label="train rmi",
+))
 
 
 def train_rmi(data: list[str] | str, out: str, max_steps: int | None = None, preset: str = "cpu",
@@ -342,12 +292,10 @@ def train_rmi(data: list[str] | str, out: str, max_steps: int | None = None, pre
     ``config`` overrides ``preset``. Writes RUN/config.json, RUN/metrics.jsonl and
     RUN/checkpoint-{last,best}.pt (``ck["config"]["kind"] == "rmi"``).
     """
-    from keydance.train import train
-
     data = [str(data)] if isinstance(data, (str, Path)) else [str(d) for d in data]
     cfg = config if config is not None else rmi_preset(preset)
     return train(cfg, data, out, max_steps=max_steps, resume=resume, device=device, progress=progress,
-                 skeleton=skeleton, method=_method())
+                 skeleton=skeleton, family=RMI)
 
 
 # ----- inference -----
@@ -358,20 +306,10 @@ def build_rmi(ck: dict) -> tuple[RMINet, RMIConfig, Skeleton]:
         kind = ck.get("config", {}).get("kind")
         raise KeydanceError(f"not an RMI checkpoint (config kind {kind!r}); "
                             "train one with keydance train --method rmi")
-    cfg = RMIConfig.from_dict(ck["config"])
-    skel = Skeleton.from_dict(ck["skeleton"])
-    net = RMINet(cfg.model, skel)
-    try:
-        net.load_state_dict(ck["model"])
-    except RuntimeError:
-        raise KeydanceError("RMI checkpoint weights do not match its config") from None
-    net.eval()
-    return net, cfg, skel
+    return build_from_checkpoint(ck)
 
 
 def predict_fn_from_checkpoint(ck: dict, batch_size: int = 256):
     """(predict_fn, skeleton): a ``keydance.evaluate.PredictFn`` for a loaded RMI checkpoint."""
-    from keydance.inference import model_predict_fn
-
     net, _, skel = build_rmi(ck)
     return model_predict_fn(net, skel, batch_size=batch_size), skel

@@ -37,17 +37,13 @@ def _threads(n: int) -> None:
 def _synthesize(args) -> None:
     from pathlib import Path
 
+    import keydance.baselines  # noqa: F401  (registers the RMI family: its checkpoints load too)
     from keydance.errors import KeydanceError
     from keydance.render.previews import write_previews
     from keydance.synthesis.controls import parse_part_values
-    from keydance.synthesis.pipeline import (
-        check_output,
-        load_model,
-        parse_keyframe_arg,
-        summary_lines,
-        synthesize,
-        variant_path,
-    )
+    from keydance.synthesis.export import check_output, variant_path
+    from keydance.synthesis.keyframes import parse_keyframe_arg
+    from keydance.synthesis.pipeline import load_model, summary_lines, synthesize
 
     _threads(args.threads)
     keys = [parse_keyframe_arg(k) for k in args.keyframes]

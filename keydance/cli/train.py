@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from keydance.errors import KeydanceError
+from keydance.model.config import ABLATIONS
 
 
 def _train(args) -> None:
@@ -56,7 +57,7 @@ def register(sub) -> None:
     t.add_argument("--resume", action="store_true")
     t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     t.add_argument("--seed", type=int)
-    t.add_argument("--ablation", choices=("one_lstm", "condition_fc", "one_decoder", "no_vfac", "no_key_loss"))
+    t.add_argument("--ablation", choices=ABLATIONS)
     t.add_argument("--skeleton")
     t.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
     t.add_argument("--quiet", action="store_true")

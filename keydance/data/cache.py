@@ -19,7 +19,7 @@ import numpy as np
 
 from keydance.errors import KeydanceError, atomic_write
 from keydance.features import FEATURE_VERSION, Features, motion_features
-from keydance.skeleton import Skeleton
+from keydance.kinematics import median_bone_lengths
 
 log = logging.getLogger(__name__)
 INDEX = "index.json"
@@ -114,12 +114,6 @@ def _stats(clips: list[Clip]) -> dict[str, list]:
     return out
 
 
-def bone_lengths(positions: np.ndarray, skeleton: Skeleton) -> np.ndarray:
-    """(T, J, 3) -> (B,) per-bone median length (marker data is noisy; SPEC/data README)."""
-    b = skeleton.bones
-    return np.median(np.linalg.norm(positions[:, b[:, 0]] - positions[:, b[:, 1]], axis=-1), axis=0)
-
-
 def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: str | None = None,
             test_fraction: float = 0.2, seed: int = 0, progress: bool = True, val_fraction: float = 0.1) -> dict:
     """Features for every clip under ``paths`` into ``cache``; returns the index."""
@@ -160,7 +154,7 @@ def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: 
             motion = load_motion(f, skeleton=skel_obj)
             skel = require_skeleton(motion)
             feats = motion_features(motion, skel)
-            bl = bone_lengths(motion.select(skel.joints), skel)
+            bl = median_bone_lengths(motion.select(skel.joints), skel)
             with atomic_write(target) as fh:
                 np.savez(fh, bone_lengths=bl, **{k: v.astype(np.float32) for k, v in feats.as_dict().items()})
             entry = dict(name=name, source=str(f), fingerprint=fp, file=f"clips/{name}.npz",

@@ -34,8 +34,8 @@ def gather(clips: list[Features], picks: list[tuple[int, int]], length: int) -> 
     def stack(key):
         return np.stack([getattr(clips[c], key)[k:k + length + 1] for c, k in picks])
 
-    return dict(local=stack("local_positions"), root=stack("root_position"), facing=stack("facing_angle"),
-                contacts=stack("contacts"), vel=stack("velocities"), vfac=stack("velocity_factors"))
+    return {"local": stack("local_positions"), "root": stack("root_position"), "facing": stack("facing_angle"),
+            "contacts": stack("contacts"), "vel": stack("velocities"), "vfac": stack("velocity_factors")}
 
 
 def to_torch(arrays: dict[str, np.ndarray], device="cpu") -> dict[str, torch.Tensor]:
@@ -76,27 +76,31 @@ class WindowSampler:
         return out
 
 
-def window_stats(sampler: WindowSampler, rng: np.random.Generator, samples: int = 2048,
-                 length: int = 70) -> dict[str, np.ndarray]:
-    """Normalisation statistics of canonical windows (stored in the model's buffers)."""
+def window_stats(sampler: WindowSampler, rng: np.random.Generator, half_window: int | None,
+                 samples: int = 2048, length: int = 70) -> dict[str, np.ndarray]:
+    """Normalisation statistics of canonical windows (stored in the model's buffers).
+
+    ``half_window``: half the trajectory controller's window (``ModelConfig.window // 2``), the
+    farthest offset ``traj_std`` measures; None (a model without controllers) leaves it out."""
     length = int(min(length, sampler.lengths.max() - 2))
     w = sampler.sample(rng, samples, length)
     eps = 1e-3
     dl = np.diff(w["local"], axis=1)
     dr = np.diff(w["root"], axis=1)
     df = np.diff(w["facing"], axis=1)
-    h = 3
-    traj = []
-    for off in range(-h, h + 1):
-        if off:
-            i0, i1 = max(0, -off), min(length + 1, length + 1 - off)
-            traj.append((w["root"][:, i0 + off:i1 + off] - w["root"][:, i0:i1]).reshape(-1, 3))
-    return dict(
-        local_mean=w["local"].mean((0, 1)), local_std=w["local"].std((0, 1)) + eps,
-        dlocal_std=dl.std((0, 1)) + eps,
-        root_std=np.sqrt((w["root"] ** 2).mean((0, 1))) + eps,
-        droot_std=dr.std((0, 1)) + eps, dfacing_std=np.array([df.std() + eps]),
-        vel_std=w["vel"].std((0, 1)) + eps,
-        vfac_mean=w["vfac"].mean((0, 1)), vfac_std=w["vfac"].std((0, 1)) + eps,
-        traj_std=np.concatenate(traj).std(0) + eps,
-    )
+    stats = {
+        "local_mean": w["local"].mean((0, 1)), "local_std": w["local"].std((0, 1)) + eps,
+        "dlocal_std": dl.std((0, 1)) + eps,
+        "root_std": np.sqrt((w["root"] ** 2).mean((0, 1))) + eps,
+        "droot_std": dr.std((0, 1)) + eps, "dfacing_std": np.array([df.std() + eps]),
+        "vel_std": w["vel"].std((0, 1)) + eps,
+        "vfac_mean": w["vfac"].mean((0, 1)), "vfac_std": w["vfac"].std((0, 1)) + eps,
+    }
+    if half_window is not None:
+        traj = []
+        for off in range(-half_window, half_window + 1):
+            if off:
+                i0, i1 = max(0, -off), min(length + 1, length + 1 - off)
+                traj.append((w["root"][:, i0 + off:i1 + off] - w["root"][:, i0:i1]).reshape(-1, 3))
+        stats["traj_std"] = np.concatenate(traj).std(0) + eps
+    return stats

@@ -42,6 +42,13 @@ import numpy as np
 
 from keydance.errors import KeydanceError
 from keydance.features import facing_angle
+from keydance.kinematics import (
+    bone_lengths,
+    foot_contacts,
+    foot_skating,
+    median_bone_lengths,
+    velocity_factors_of,
+)
 from keydance.rotations import rotate_y
 from keydance.skeleton import Skeleton
 
@@ -72,39 +79,6 @@ def root_relative(positions: np.ndarray, skeleton: Skeleton) -> np.ndarray:
     return rotate_y(others, -angle)
 
 
-def velocity_factors_of(positions: np.ndarray, skeleton: Skeleton) -> np.ndarray:
-    """(B, N+1, J, 3) -> (B, N, 5) velocity factors of frames 1..N, v_t = x_t - x_{t-1}."""
-    speed = np.linalg.norm(np.diff(positions, axis=1), axis=-1)  # (B, N, J)
-    return speed @ skeleton.part_weights().T
-
-
-def bone_lengths(positions: np.ndarray, skeleton: Skeleton) -> np.ndarray:
-    """(..., J, 3) -> (..., n_bones) cm, bones in ``skeleton.bones`` order."""
-    b = skeleton.bones
-    return np.linalg.norm(positions[..., b[:, 0], :] - positions[..., b[:, 1], :], axis=-1)
-
-
-def contact_labels(positions: np.ndarray, skeleton: Skeleton) -> np.ndarray:
-    """(B, N+1, J, 3) -> (B, N+1, 4) 0/1 foot contacts, the rule of ``features.foot_contacts``
-    (slow and near the lowest height) with the lowest height taken within each window."""
-    idx = skeleton.contact_indices
-    feet = positions[:, :, idx]  # (B, N+1, 4, 3)
-    speed = np.linalg.norm(np.diff(feet, axis=1), axis=-1)
-    speed = np.concatenate([speed[:, :1], speed], axis=1)  # v_0 = v_1, as in features
-    height = feet[..., 1]
-    low = height - height.min(axis=1, keepdims=True) < skeleton.contact_height
-    return ((speed < skeleton.contact_speed) & low).astype(np.float64)
-
-
-def _skate(positions: np.ndarray, contacts: np.ndarray, skeleton: Skeleton) -> np.ndarray:
-    feet = positions[:, :, skeleton.contact_indices]  # (B, N+1, 4, 3)
-    hspeed = np.linalg.norm(np.diff(feet[..., [0, 2]], axis=1), axis=-1)  # (B, N, 4), frames 1..N
-    c = contacts[:, 1:]
-    n = c.sum(axis=(1, 2))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 0, (hspeed * c).sum(axis=(1, 2)) / n, np.nan)
-
-
 def transition_metrics(pred: np.ndarray, gt: np.ndarray, skeleton: Skeleton, *,
                        gt_contacts: np.ndarray | None = None,
                        reference_bone_lengths: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -112,7 +86,7 @@ def transition_metrics(pred: np.ndarray, gt: np.ndarray, skeleton: Skeleton, *,
 
     pred, gt: (B, N+1, J, 3) or (N+1, J, 3) global cm, frames k1..k2.
     gt_contacts: (B, N+1, 4) 0/1 ground-truth contact labels of those frames (from the whole
-        clip's features, as training sees them); default: ``contact_labels(gt)``.
+        clip's features, as training sees them); default: ``kinematics.foot_contacts(gt)``.
     reference_bone_lengths: (n_bones,) or (B, n_bones) cm, the clip's median bone lengths;
         default: the median over the ground-truth window.
     """
@@ -131,19 +105,19 @@ def transition_metrics(pred: np.ndarray, gt: np.ndarray, skeleton: Skeleton, *,
     mpjpe = np.linalg.norm(p - g, axis=-1).mean(axis=(1, 2))
 
     if gt_contacts is None:
-        gt_contacts = contact_labels(gt, skeleton)
+        gt_contacts = foot_contacts(gt, skeleton)
     gt_contacts = np.asarray(gt_contacts, np.float64).reshape(B, n1, 4)
-    foot_skate = _skate(pred, gt_contacts, skeleton)
-    foot_skate_gt = _skate(gt, gt_contacts, skeleton)
+    foot_skate = foot_skating(pred, gt_contacts, skeleton)
+    foot_skate_gt = foot_skating(gt, gt_contacts, skeleton)
 
     if reference_bone_lengths is None:
-        reference_bone_lengths = np.median(bone_lengths(gt, skeleton), axis=1)  # (B, n_bones)
+        reference_bone_lengths = median_bone_lengths(gt, skeleton)  # (B, n_bones)
     ref = np.broadcast_to(np.asarray(reference_bone_lengths, np.float64), (B, len(skeleton.bones)))
     bone_error = np.abs(bone_lengths(p, skeleton) - ref[:, None]).mean(axis=(1, 2))
 
     key_error = np.linalg.norm(pred[:, -1] - gt[:, -1], axis=-1).mean(axis=1)
-    return dict(lrp=lrp, g_v=g_v, g_r=g_r, mpjpe=mpjpe, foot_skate=foot_skate, foot_skate_gt=foot_skate_gt,
-                bone_error=bone_error, key_error=key_error)
+    return {"lrp": lrp, "g_v": g_v, "g_r": g_r, "mpjpe": mpjpe, "foot_skate": foot_skate,
+            "foot_skate_gt": foot_skate_gt, "bone_error": bone_error, "key_error": key_error}
 
 
 def aggregate(per_transition: Mapping[str, np.ndarray], delta_v: float = DELTA_V,

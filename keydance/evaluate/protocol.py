@@ -1,61 +1,39 @@
-"""Evaluation protocol of SPEC section 7: test windows, metrics per length, tables.
+"""Evaluation protocol of SPEC section 7: test windows, metrics per length, and the methods scored.
 
-Protocol. For every clip and every transition length N in (10, 50, 100, 150), keyframe k1 runs
-over 0, 25, 50, ... while ``k1 + N + 1 < T`` (T = the clip's frames), and k2 = k1 + N. A method
-is given the clip (its keyframe poses and, as controls, its own root trajectory and velocity
-factors) and returns the global positions of frames k1..k2; ``keydance.evaluate.metrics`` scores them.
-The transitions of one length are pooled over all clips, then LRP is their mean and AVF / ART
-the shares under 1.0 cm/frame / 7.0 cm; the "avg" column is the plain mean over the lengths
-(as in the paper's tables).
-
-Which choices reproduce the independent scorer's figures (SPEC 7, interpolation on the three
-``cyprus/authors-23joint`` clips: LRP 16.99 / 81.20 / 106.21 / 115.74, AVF 0.72 / 0.29 / 0.17 /
-0.10, ART 1.0 at N = 10 / 50 / 100 / 150), measured with ``tests/test_interpolation_golden.py``:
-
-- frames averaged: the N frames k1+1..k2 (keyframe k2 included, k1 not), as in the paper's sums.
-  Averaging k1+1..k2-1 instead gives LRP 18.88 / 82.85 / 107.28 / 116.51 (11% off at N = 10).
-- LRP: root-relative positions of the 23 non-root joints, each pose rotated into its own facing
-  frame (facing from hips and shoulders, ``features.facing_angle``), the 69-vector's L2 norm.
-- g_v: velocity factors of both motions from backward differences inside the window, so the
-  first predicted frame's velocity is taken against keyframe k1; all N frames and 5 parts
-  averaged. Dropping the first frame gives AVF 0.72 / 0.29 / 0.18 / 0.10, dropping the last
-  0.73 / 0.29 / 0.18 / 0.10 (N = 100 off by 7%).
-- pooling: all transitions of a length over the three clips (89 / 84 / 78 / 72 windows) before
-  averaging. Averaging per clip first gives LRP 17.12 / 80.66 / 104.80 / 113.59 and
-  AVF 0.72 / 0.26 / 0.15 / 0.08.
-- interpolation: slerp of every joint's local rotation (root included), root on the true
-  trajectory (see ``keydance.baselines.interpolation``).
-
-With these choices the figures come out as 16.99 / 81.20 / 106.21 / 115.74 and
-0.719 / 0.286 / 0.167 / 0.097, ART 1.0: all four LRPs to the printed two decimals.
+For every clip and every transition length N in ``LENGTHS``, keyframe k1 runs over 0, ``STRIDE``,
+2 ``STRIDE``, ... while ``k1 + N + 1 < T`` (T = the clip's frames), and k2 = k1 + N. A method is
+given the clip (its keyframe poses and, as controls, its own root trajectory and velocity
+factors) and returns the global positions of frames k1..k2; ``keydance.evaluate.metrics`` scores
+them. The transitions of one length are pooled over all clips, then LRP is their mean and AVF /
+ART the shares under ``DELTA_V`` cm/frame / ``DELTA_R`` cm; the "avg" column is the plain mean
+over the lengths (as in the paper's tables). Why these choices: docs/evaluation.md.
 
 A method plugs in as a ``PredictFn``: ``predict_fn(motion, requests) -> (B, N+1, J, 3)``, where
 requests are (k1, N) pairs that all share one N, and the result holds global cm positions of
-frames k1..k1+N in ``motion.skeleton.joints`` order. The interpolation baseline's is
-``keydance.baselines.interpolation.predict``; a neural model wraps its sampler the same way.
+frames k1..k1+N in ``motion.skeleton.joints`` order. ``predict_fn_for`` makes one from a method
+name (``METHODS``); ``evaluate_checkpoints`` scores trained checkpoints beside the baselines.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
+import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from keydance.errors import KeydanceError, atomic_write
-from keydance.evaluate.metrics import DELTA_R, DELTA_V, aggregate, bone_lengths, concat, transition_metrics
-from keydance.features import foot_contacts, velocities
+from keydance.errors import KeydanceError
+from keydance.evaluate import DEFAULT_METHODS, FOLLOW_CHOICES, LENGTHS, METHODS, STRIDE
+from keydance.evaluate.metrics import DELTA_R, DELTA_V, aggregate, concat, transition_metrics
+from keydance.evaluate.report import format_markdown, save_report
+from keydance.kinematics import foot_contacts, median_bone_lengths
 from keydance.motion import Motion
 
 log = logging.getLogger(__name__)
-
-LENGTHS = (10, 50, 100, 150)
-STRIDE = 25
 
 #: predict_fn(motion, [(k1, N), ...] all with one N) -> (B, N+1, J, 3) global cm, frames k1..k1+N.
 PredictFn = Callable[[Motion, Sequence[tuple[int, int]]], np.ndarray]
@@ -72,7 +50,7 @@ class _Clip:
 
     motion: Motion
     positions: np.ndarray  # (T, J, 3) cm, skeleton joint order
-    contacts: np.ndarray  # (T, 4) 0/1, whole-clip labels (as in the features)
+    contacts: np.ndarray  # (T, 4) 0/1, whole-clip labels (the features' rule)
     bones: np.ndarray  # (n_bones,) cm, median over the clip
 
 
@@ -81,8 +59,7 @@ def _prepare(motion: Motion) -> _Clip:
     if skel is None:
         raise KeydanceError("cannot tell this clip's skeleton; load it with a skeleton name", motion.source)
     pos = motion.select(skel.joints)
-    return _Clip(motion, pos, foot_contacts(pos, velocities(pos), skel),
-                 np.median(bone_lengths(pos, skel), axis=0))
+    return _Clip(motion, pos, foot_contacts(pos, skel), median_bone_lengths(pos, skel))
 
 
 def evaluate_method(predict_fn: PredictFn, clips: Sequence[Motion], lengths: Sequence[int] = LENGTHS, *,
@@ -91,7 +68,7 @@ def evaluate_method(predict_fn: PredictFn, clips: Sequence[Motion], lengths: Seq
     """Score one method on clips at each transition length.
 
     Returns ``{"lengths": {N: metrics}, "average": metrics}`` where metrics is
-    ``keydance.metrics.aggregate``'s dict (LRP, AVF, ART, mpjpe, foot_skate, foot_skate_gt,
+    ``keydance.evaluate.metrics.aggregate``'s dict (LRP, AVF, ART, mpjpe, foot_skate, foot_skate_gt,
     bone_error, key_error, g_v, g_r, count); "average" is the mean over lengths (count summed).
     With ``keep_transitions`` also ``"transitions": {N: {"clip": (n,), "k1": (n,), metric: (n,)}}``.
     """
@@ -150,55 +127,126 @@ def evaluate_methods(methods: Mapping[str, PredictFn], clips: Sequence[Motion],
     return {name: evaluate_method(fn, prepared, lengths, **kw) for name, fn in methods.items()}
 
 
-# ----- reports -----
+# ----- methods by name, and whole runs -----
 
-_FORMATS = {"LRP": ("LRP (cm)", "{:.2f}"), "AVF": ("AVF", "{:.2f}"), "ART": ("ART", "{:.2f}"),
-            "mpjpe": ("Mean joint error (cm)", "{:.2f}"), "foot_skate": ("Foot skating (cm/frame)", "{:.3f}"),
-            "foot_skate_gt": ("Foot skating of the ground truth (cm/frame)", "{:.3f}"),
-            "bone_error": ("Bone-length error (cm)", "{:.3f}"),
-            "key_error": ("Keyframe k2 error (cm)", "{:.2f}"),
-            "g_v": ("g_v (cm/frame)", "{:.3f}"), "g_r": ("g_r (cm)", "{:.2f}")}
-DEFAULT_TABLES = ("LRP", "AVF", "ART", "mpjpe", "foot_skate", "bone_error", "key_error")
+def predict_fn_for(method: str, checkpoint: str | os.PathLike | None = None, follow: bool = True):
+    """(predict_fn, skeleton or None) for a name of ``METHODS``: the interpolation baseline (with
+    the velocity-factor following step for ``interpolation+follow``), or the model / RMI of
+    ``checkpoint`` (``follow``: the model's following step; the skeleton is the checkpoint's)."""
+    if method in ("interpolation", "interpolation+follow"):
+        from keydance.baselines.interpolation import predict
 
+        if method == "interpolation+follow":
+            from keydance.synthesis.follow import following
 
-def format_markdown(results: Mapping[str, Mapping], metrics: Sequence[str] = DEFAULT_TABLES) -> str:
-    """One Markdown table per metric, rows = methods, columns = lengths and avg (the paper's
-    layout). ``results`` is ``{method: evaluate_method(...)}``."""
-    if not results:
-        return ""
-    lengths = list(next(iter(results.values()))["lengths"])
-    blocks = []
-    for metric in metrics:
-        title, fmt = _FORMATS.get(metric, (metric, "{:.3f}"))
-        lines = [f"| {title} | " + " | ".join(str(n) for n in lengths) + " | avg |",
-                 "| --- |" + " --- |" * (len(lengths) + 1)]
-        for name, res in results.items():
-            cells = [res["lengths"][n][metric] for n in lengths] + [res["average"][metric]]
-            text = ["-" if math.isnan(v) else fmt.format(v) for v in cells]
-            lines.append(f"| {name} | " + " | ".join(text) + " |")
-        blocks.append("\n".join(lines))
-    counts = next(iter(results.values()))["lengths"]
-    blocks.append("Transitions per length: " + ", ".join(f"N={n}: {counts[n]['count']}" for n in lengths))
-    return "\n\n".join(blocks) + "\n"
+            return following(predict, None), None
+        return predict, None
+    if checkpoint is None:
+        raise KeydanceError(f"--method {method} needs --checkpoint")
+    import keydance.baselines  # noqa: F401  (registers the RMI family for build_model)
+    from keydance.checkpoint import build_model, load_checkpoint
+
+    ck = load_checkpoint(checkpoint)
+    if method == "rmi":
+        from keydance.baselines.rmi import predict_fn_from_checkpoint
+
+        return predict_fn_from_checkpoint(ck)
+    from keydance.inference import model_predict_fn
+
+    net, _, skel = build_model(ck)
+    return model_predict_fn(net, skel, follow=follow), skel
 
 
-def _plain(x):
-    if isinstance(x, Mapping):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, (float, np.floating)):
-        return None if math.isnan(x) else float(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
+def clip_stem(path: Path) -> str:
+    """A clip's name as the splits record it: a folder's name, a file's stem."""
+    return path.name if path.is_dir() else path.stem
 
 
-def to_json(results: Mapping, **extra) -> str:
-    """JSON text of results (NaN as null), with any extra top-level fields (clips, protocol)."""
-    return json.dumps(_plain({**extra, "results": results}), indent=2) + "\n"
+def _checkpoint_label(path: str | os.PathLike) -> str:
+    """The run folder of ``.../RUN/checkpoint-*.pt``, else the file's stem."""
+    p = Path(path)
+    return p.parent.name if p.stem.startswith("checkpoint") else p.stem
+
+
+def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, test_split: bool):
+    """({row label: predict_fn}, their common skeleton or None, the stems of the clips every
+    checkpoint held out for testing, or None unless ``test_split``)."""
+    rows: dict[str, PredictFn] = {}
+    skeleton = test_stems = None
+    for path in checkpoints:
+        from keydance.checkpoint import build_model, load_checkpoint
+        from keydance.inference import model_predict_fn
+
+        ck = load_checkpoint(path)
+        label = _checkpoint_label(path)
+        if ck["config"].get("kind") == "rmi":
+            from keydance.baselines.rmi import predict_fn_from_checkpoint
+
+            fn, skel = predict_fn_from_checkpoint(ck)
+            rows[f"RMI ({label})"] = fn  # the baseline as published
+            if follow == "both":
+                from keydance.synthesis.follow import following
+
+                rows[f"RMI ({label}) + follow"] = following(fn, skel)
+        else:
+            net, _, skel = build_model(ck)
+            if follow in ("off", "both"):
+                rows[f"{label} (network only)"] = model_predict_fn(net, skel, follow=False)
+            if follow in ("on", "both"):
+                rows[label] = model_predict_fn(net, skel, follow=True)
+        if skeleton is not None and skel.name != skeleton.name:
+            raise KeydanceError("checkpoints of different skeletons", path)
+        skeleton = skel
+        if test_split:
+            # Cache clip names carry a 6-hex-digit suffix; the source stem is what --data holds.
+            stems = {re.sub(r"-[0-9a-f]{6}$", "", n) for n, sp in (ck.get("split") or {}).items() if sp == "test"}
+            test_stems = stems if test_stems is None else test_stems & stems
+    return rows, skeleton, test_stems
+
+
+def _score_files(files: Sequence[Path], methods: Mapping[str, PredictFn], lengths: Sequence[int], stride: int,
+                 protocol: dict, **load) -> dict:
+    """Load the clips (``load``: load_motion's skeleton, drop_joints), score every method: a run."""
+    from keydance.io import load_motion
+
+    clips = [load_motion(f, **load) for f in files]
+    results = evaluate_methods(methods, clips, lengths, stride=stride)
+    return {"clips": [str(f) for f in files], "protocol": protocol, "results": results,
+            "markdown": format_markdown(results)}
+
+
+def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequence[str | os.PathLike] = (),
+                         methods: Sequence[str] = DEFAULT_METHODS, lengths: Sequence[int] = LENGTHS, *,
+                         stride: int = STRIDE, split: str = "test", follow: str = "on") -> dict:
+    """Score checkpoints and the interpolation baselines on the clips under ``data``.
+
+    Rows: "Interpolation" and "Interpolation + follow" where ``methods`` names them, then per
+    checkpoint (labelled by its run folder) the model with the following step ("LABEL",
+    ``follow="on"``), without it ("LABEL (network only)", ``"off"``) or both; an RMI checkpoint
+    gives "RMI (LABEL)", and with ``"both"`` also "RMI (LABEL) + follow". ``split="test"`` keeps
+    only the clips every checkpoint held out (``"all"``: every clip). Returns the run
+    ``{"clips", "protocol": {lengths, stride, split}, "results", "markdown"}``.
+    """
+    for name in methods:
+        if name not in METHODS:
+            raise KeydanceError(f"unknown method {name!r}; choose {', '.join(METHODS)}")
+    if follow not in FOLLOW_CHOICES:
+        raise KeydanceError(f"follow must be one of {', '.join(FOLLOW_CHOICES)}, got {follow!r}")
+    rows, skeleton, test_stems = _checkpoint_rows(checkpoints, follow, split == "test")
+    for name, label in (("interpolation+follow", "Interpolation + follow"), ("interpolation", "Interpolation")):
+        if name in methods:
+            rows = {label: predict_fn_for(name)[0], **rows}
+    if not rows:
+        raise KeydanceError("nothing to evaluate: give --checkpoint and/or --methods interpolation")
+    from keydance.data.cache import find_clips
+
+    files = find_clips(list(data))
+    if test_stems is not None:
+        files = [f for f in files if clip_stem(f) in test_stems]
+        if not files:
+            raise KeydanceError("none of the checkpoint's test clips is in --data (use --split all)")
+    protocol = {"lengths": list(lengths), "stride": stride, "split": split}
+    return _score_files(files, rows, lengths, stride, protocol, skeleton=skeleton)
 
 
 def run_evaluation(paths: Sequence[str | os.PathLike], methods: Mapping[str, PredictFn] | None = None,
@@ -209,19 +257,10 @@ def run_evaluation(paths: Sequence[str | os.PathLike], methods: Mapping[str, Pre
     write the JSON and Markdown reports. Returns {"clips", "protocol", "results", "markdown"}."""
     from keydance.baselines import BASELINES
     from keydance.data.cache import find_clips
-    from keydance.io import load_motion
 
     files = find_clips(list(paths))
-    clips = [load_motion(f, skeleton=skeleton, drop_joints=drop_joints) for f in files]
     methods = dict(BASELINES) if methods is None else dict(methods)
-    results = evaluate_methods(methods, clips, lengths, stride=stride)
     protocol = {"lengths": list(map(int, lengths)), "stride": stride, "delta_v": DELTA_V, "delta_r": DELTA_R}
-    markdown = format_markdown(results)
-    clip_names = [str(f) for f in files]
-    if json_path is not None:
-        with atomic_write(Path(json_path), "w") as fh:
-            fh.write(to_json(results, clips=clip_names, protocol=protocol))
-    if markdown_path is not None:
-        with atomic_write(Path(markdown_path), "w") as fh:
-            fh.write(markdown)
-    return {"clips": clip_names, "protocol": protocol, "results": results, "markdown": markdown}
+    run = _score_files(files, methods, lengths, stride, protocol, skeleton=skeleton, drop_joints=drop_joints)
+    save_report(run, json_path=json_path, markdown_path=markdown_path)
+    return run

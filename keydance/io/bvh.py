@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from keydance.errors import KeydanceError, atomic_write
+from keydance.errors import KeydanceError, atomic_write, read_input
 from keydance.motion import Motion
 from keydance.rotations import euler_to_quat_xyzw, quat_xyzw_to_euler
 
@@ -22,14 +22,7 @@ _CHANNELS = {"xposition", "yposition", "zposition", "xrotation", "yrotation", "z
 def _read_text(path: Path) -> str:
     if path.is_dir():
         raise KeydanceError("is a folder, expected a BVH file", path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise KeydanceError("file not found", path) from None
-    except OSError as err:
-        raise KeydanceError(f"cannot read ({err.strerror})", path) from None
-    if not data.strip():
-        raise KeydanceError("file is empty", path)
+    data = read_input(path)
     if b"\x00" in data[:4096]:
         raise KeydanceError("binary data, expected a text BVH file", path)
     try:
@@ -50,100 +43,122 @@ def _float(tok: str, path, line: int, what: str) -> float:
     return v
 
 
-def load(path: str | os.PathLike) -> Motion:
-    path = Path(path)
-    text = _read_text(path)
-    lines = text.splitlines()
-    joints: list[str] = []
-    parents: list[int] = []
-    offsets: list[list[float]] = []
-    channels: list[list[str]] = []
-    end_sites: dict[int, np.ndarray] = {}
-    stack: list[int] = []  # joint index per open brace; -2 marks an End Site
-    pending: int | None = None  # joint whose "{" is expected next
-    i = 0
-    n = len(lines)
-    while i < n and not lines[i].strip():
-        i += 1
-    if i >= n or lines[i].split()[0].upper() != "HIERARCHY":
-        raise KeydanceError("expected 'HIERARCHY' at the start of a BVH file", path, i + 1)
-    i += 1
-    seen_root = False
-    while i < n:
-        toks = lines[i].split()
-        lineno = i + 1
-        i += 1
-        if not toks:
-            continue
-        key = toks[0].upper()
-        if key in ("ROOT", "JOINT"):
-            if key == "ROOT":
-                if seen_root or stack:
-                    raise KeydanceError("only one ROOT is supported, at the top level", path, lineno)
-                seen_root = True
-            elif not stack or stack[-1] < 0:
-                raise KeydanceError("JOINT outside a joint's braces", path, lineno)
-            if len(toks) < 2:
-                raise KeydanceError(f"{toks[0]} needs a name", path, lineno)
-            name = " ".join(toks[1:])
-            if name in joints:
-                raise KeydanceError(f"joint name {name!r} appears twice", path, lineno)
-            joints.append(name)
-            parents.append(stack[-1] if stack else -1)
-            offsets.append([0.0, 0.0, 0.0])
-            channels.append([])
-            pending = len(joints) - 1
-        elif key == "END":
-            if not stack or stack[-1] < 0:
-                raise KeydanceError("End Site outside a joint", path, lineno)
-            pending = -(stack[-1] + 2)
-        elif key == "{":
-            if pending is None:
-                raise KeydanceError("unexpected '{'", path, lineno)
-            stack.append(pending)  # an End Site of joint j is pushed as -(j + 2)
-            pending = None
-        elif key == "}":
-            if not stack:
-                raise KeydanceError("unbalanced '}'", path, lineno)
-            stack.pop()
-        elif key == "OFFSET":
-            if not stack:
-                raise KeydanceError("OFFSET outside a joint", path, lineno)
-            if len(toks) != 4:
-                raise KeydanceError("OFFSET needs three numbers", path, lineno)
-            vals = [_float(t, path, lineno, "OFFSET") for t in toks[1:]]
-            if stack[-1] >= 0:
-                offsets[stack[-1]] = vals
-            else:
-                end_sites[-2 - stack[-1]] = np.array(vals)
-        elif key == "CHANNELS":
-            if not stack or stack[-1] < 0:
-                raise KeydanceError("CHANNELS outside a joint", path, lineno)
-            if len(toks) < 2 or not toks[1].isdecimal():  # isdigit() admits '²', which int() refuses
-                raise KeydanceError("CHANNELS needs a count", path, lineno)
-            count = int(toks[1])
-            names = toks[2:]
-            if len(names) != count:
-                raise KeydanceError(f"CHANNELS says {count} but lists {len(names)}", path, lineno)
-            for c in names:
-                if c.lower() not in _CHANNELS:
-                    raise KeydanceError(f"unknown channel {c!r}", path, lineno)
-            if len({c.lower() for c in names}) != len(names):
-                raise KeydanceError("a channel is listed twice", path, lineno)
-            channels[stack[-1]] = [c.lower() for c in names]
-        elif key == "MOTION":
-            break
-        else:
-            raise KeydanceError(f"unexpected {toks[0]!r} in the HIERARCHY", path, lineno)
-    else:
-        raise KeydanceError("no MOTION section (truncated header?)", path, n)
-    if not joints:
-        raise KeydanceError("no ROOT joint in the HIERARCHY", path)
-    if stack or pending is not None:
-        raise KeydanceError("unbalanced braces in the HIERARCHY", path, i)
+class _Hierarchy:
+    """The HIERARCHY block, read line by line: joints in file order, each with its parent,
+    OFFSET, channels and End Site."""
 
-    # Frames: N / Frame Time: dt
-    def header_value(label: str) -> tuple[str, int]:
+    def __init__(self, path: Path):
+        self.path = path
+        self.joints: list[str] = []
+        self.parents: list[int] = []
+        self.offsets: list[list[float]] = []
+        self.channels: list[list[str]] = []
+        self.end_sites: dict[int, np.ndarray] = {}
+        self.stack: list[int] = []  # joint index per open brace; an End Site of joint j is -(j + 2)
+        self.pending: int | None = None  # joint whose "{" is expected next
+        self.seen_root = False
+
+    def error(self, message: str, lineno: int) -> KeydanceError:
+        return KeydanceError(message, self.path, lineno)
+
+    def read(self, lines: list[str]) -> int:
+        """Parse from the HIERARCHY line; returns the index of the line after MOTION."""
+        start, n = 0, len(lines)
+        while start < n and not lines[start].strip():
+            start += 1
+        if start >= n or lines[start].split()[0].upper() != "HIERARCHY":
+            raise self.error("expected 'HIERARCHY' at the start of a BVH file", start + 1)
+        for i in range(start + 1, n):
+            toks = lines[i].split()
+            if toks and toks[0].upper() == "MOTION":
+                break
+            if toks:
+                self.line(toks, i + 1)
+        else:
+            raise self.error("no MOTION section (truncated header?)", n)
+        if not self.joints:
+            raise KeydanceError("no ROOT joint in the HIERARCHY", self.path)
+        if self.stack or self.pending is not None:
+            raise self.error("unbalanced braces in the HIERARCHY", i + 1)
+        return i + 1
+
+    def line(self, toks: list[str], lineno: int) -> None:
+        key = toks[0].upper()
+        handler = {"ROOT": self.joint, "JOINT": self.joint, "END": self.end_site, "{": self.open,
+                   "}": self.close, "OFFSET": self.offset, "CHANNELS": self.channel_list}.get(key)
+        if handler is None:
+            raise self.error(f"unexpected {toks[0]!r} in the HIERARCHY", lineno)
+        handler(toks, lineno)
+
+    def in_joint(self) -> bool:
+        return bool(self.stack) and self.stack[-1] >= 0
+
+    def joint(self, toks: list[str], lineno: int) -> None:
+        if toks[0].upper() == "ROOT":
+            if self.seen_root or self.stack:
+                raise self.error("only one ROOT is supported, at the top level", lineno)
+            self.seen_root = True
+        elif not self.in_joint():
+            raise self.error("JOINT outside a joint's braces", lineno)
+        if len(toks) < 2:
+            raise self.error(f"{toks[0]} needs a name", lineno)
+        name = " ".join(toks[1:])
+        if name in self.joints:
+            raise self.error(f"joint name {name!r} appears twice", lineno)
+        self.joints.append(name)
+        self.parents.append(self.stack[-1] if self.stack else -1)
+        self.offsets.append([0.0, 0.0, 0.0])
+        self.channels.append([])
+        self.pending = len(self.joints) - 1
+
+    def end_site(self, toks: list[str], lineno: int) -> None:
+        if not self.in_joint():
+            raise self.error("End Site outside a joint", lineno)
+        self.pending = -(self.stack[-1] + 2)
+
+    def open(self, toks: list[str], lineno: int) -> None:
+        if self.pending is None:
+            raise self.error("unexpected '{'", lineno)
+        self.stack.append(self.pending)
+        self.pending = None
+
+    def close(self, toks: list[str], lineno: int) -> None:
+        if not self.stack:
+            raise self.error("unbalanced '}'", lineno)
+        self.stack.pop()
+
+    def offset(self, toks: list[str], lineno: int) -> None:
+        if not self.stack:
+            raise self.error("OFFSET outside a joint", lineno)
+        if len(toks) != 4:
+            raise self.error("OFFSET needs three numbers", lineno)
+        vals = [_float(t, self.path, lineno, "OFFSET") for t in toks[1:]]
+        if self.stack[-1] >= 0:
+            self.offsets[self.stack[-1]] = vals
+        else:
+            self.end_sites[-2 - self.stack[-1]] = np.array(vals)
+
+    def channel_list(self, toks: list[str], lineno: int) -> None:
+        if not self.in_joint():
+            raise self.error("CHANNELS outside a joint", lineno)
+        if len(toks) < 2 or not toks[1].isdecimal():  # isdigit() admits '²', which int() refuses
+            raise self.error("CHANNELS needs a count", lineno)
+        count, names = int(toks[1]), toks[2:]
+        if len(names) != count:
+            raise self.error(f"CHANNELS says {count} but lists {len(names)}", lineno)
+        for c in names:
+            if c.lower() not in _CHANNELS:
+                raise self.error(f"unknown channel {c!r}", lineno)
+        if len({c.lower() for c in names}) != len(names):
+            raise self.error("a channel is listed twice", lineno)
+        self.channels[self.stack[-1]] = [c.lower() for c in names]
+
+
+def _frame_header(lines: list[str], i: int, path: Path) -> tuple[int, float, int]:
+    """The 'Frames: N' and 'Frame Time: dt' lines from index i -> (N, dt, index after them)."""
+    n = len(lines)
+
+    def value_of(label: str) -> tuple[str, int]:
         nonlocal i
         while i < n and not lines[i].strip():
             i += 1
@@ -155,24 +170,26 @@ def load(path: str | os.PathLike) -> Motion:
             raise KeydanceError(f"expected '{label}', found {line.strip()[:40]!r}", path, i)
         return line.split(":", 1)[1].strip(), i
 
-    value, lineno = header_value("Frames:")
+    value, lineno = value_of("Frames:")
     try:
         frames = int(value)
     except ValueError:
         raise KeydanceError(f"frame count {value!r} is not a whole number", path, lineno) from None
     if frames <= 0:
         raise KeydanceError(f"frame count must be positive, found {frames}", path, lineno)
-    value, lineno = header_value("Frame Time:")
+    value, lineno = value_of("Frame Time:")
     dt = _float(value, path, lineno, "the frame time")
     if dt <= 0:
         raise KeydanceError(f"frame time must be positive, found {value}", path, lineno)
     if not np.isfinite(1.0 / dt):
         raise KeydanceError(f"frame time {value} is too small (the frame rate would be infinite)",
                             path, lineno)
+    return frames, dt, i
 
-    num_channels = sum(len(c) for c in channels)
-    first_row = i
-    rows = [r for r in lines[i:]]
+
+def _frame_values(rows: list[str], frames: int, num_channels: int, first_row: int, path: Path) -> np.ndarray:
+    """The MOTION rows -> (frames, num_channels) float64, converted in one numpy call; on a
+    problem, the row that has it is found and named."""
     while rows and not rows[-1].strip():
         rows.pop()
     if len(rows) != frames:
@@ -199,17 +216,21 @@ def load(path: str | os.PathLike) -> Motion:
     if not np.isfinite(data).all():
         k = int(np.where(~np.isfinite(data).all(axis=1))[0][0])
         raise KeydanceError("a value is NaN or infinite", path, first_row + k + 1)
+    return data
 
-    J = len(joints)
-    offsets_a = np.array(offsets)
-    translations = np.broadcast_to(offsets_a, (frames, J, 3)).copy()
+
+def _motion(h: _Hierarchy, data: np.ndarray, dt: float) -> Motion:
+    """Channel values -> Motion: position channels replace the joint's OFFSET, rotation
+    channels become quaternions in each joint's own Euler order."""
+    frames, J = len(data), len(h.joints)
+    offsets = np.array(h.offsets)
+    translations = np.broadcast_to(offsets, (frames, J, 3)).copy()
     rotations = np.empty((frames, J, 4))
     orders: list[str] = []
     has_pos = np.zeros(J, bool)
     col = 0
-    for j, chans in enumerate(channels):
-        order = ""
-        rot_cols = []
+    for j, chans in enumerate(h.channels):
+        order, rot_cols = "", []
         for c in chans:
             if c.endswith("position"):
                 translations[:, j, "xyz".index(c[0])] = data[:, col]
@@ -220,11 +241,20 @@ def load(path: str | os.PathLike) -> Motion:
             col += 1
         rotations[:, j] = euler_to_quat_xyzw(data[:, rot_cols], order)
         orders.append(order if len(order) == 3 else "ZXY")
-    motion = Motion(
-        joints=joints, parents=np.array(parents), fps=1.0 / dt, rotations=rotations,
-        translations=translations, offsets=offsets_a, channel_orders=orders,
-        has_position_channels=has_pos, end_sites=end_sites, source=str(path),
-    )
+    return Motion(joints=h.joints, parents=np.array(h.parents), fps=1.0 / dt, rotations=rotations,
+                  translations=translations, offsets=offsets, channel_orders=orders,
+                  has_position_channels=has_pos, end_sites=h.end_sites, source=str(h.path))
+
+
+def load(path: str | os.PathLike) -> Motion:
+    """Read a BVH file; every problem is a KeydanceError naming the file and line."""
+    path = Path(path)
+    lines = _read_text(path).splitlines()
+    h = _Hierarchy(path)
+    i = h.read(lines)
+    frames, dt, first_row = _frame_header(lines, i, path)
+    data = _frame_values(lines[first_row:], frames, sum(len(c) for c in h.channels), first_row, path)
+    motion = _motion(h, data, dt)
     # Finite values can still overflow when offsets and positions add up along the chain.
     with np.errstate(over="ignore", invalid="ignore"):  # no RuntimeWarning on stderr
         positions = motion.positions

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from keydance.errors import KeydanceError
+from keydance.errors import KeydanceError, read_input
 from keydance.motion import Motion
 from keydance.skeleton import Skeleton, get_skeleton
 
@@ -27,14 +27,7 @@ def resolve(path: str | os.PathLike) -> Path:
 def load(path: str | os.PathLike, skeleton: Skeleton | None = None) -> Motion:
     path = resolve(path)
     skeleton = skeleton or get_skeleton("melody")
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise KeydanceError("file not found", path) from None
-    except OSError as err:
-        raise KeydanceError(f"cannot read ({err.strerror})", path) from None
-    if not raw.strip():
-        raise KeydanceError("file is empty", path)
+    raw = read_input(path)
     try:
         data = json.loads(raw.decode("utf-8"))
     except UnicodeDecodeError:

@@ -52,6 +52,9 @@ class LossConfig:
     # Geometric losses (bone, contact, velocity, root, key, vfac) are measured in this unit so
     # their magnitudes are comparable to the z-scored reconstruction loss.
     length_unit_cm: float = 10.0
+    # L_vfac's unit (cm/frame); 0 = length_unit_cm. Measured in 10 cm, a factor error of 1
+    # cm/frame weighs 0.01 and the network learns to ignore its velocity-factor control.
+    vfac_unit: float = 0.0
 
 
 @dataclass
@@ -71,6 +74,8 @@ class TrainConfig:
     lr_schedule: str = "constant"  # or "cosine": lr down to lr * lr_final at `steps`
     warmup_steps: int = 0  # linear warm-up from 0 to lr
     lr_final: float = 0.05
+    decay_start: int = 0  # the cosine starts here (after the warm-up in any case)
+    compile: bool = False  # torch.compile the per-frame modules (keydance.model.compiled)
     window_stride: int = 1  # start-frame stride when enumerating a paper epoch's windows
     ss_decay: float = 0.9  # scheduled sampling: beta = ss_decay ** epoch
     ss_min: float = 0.0
@@ -99,7 +104,7 @@ class RunConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "RunConfig":
+    def from_dict(cls, d: dict) -> RunConfig:
         cfg = cls()
         _apply(cfg, d, "config")
         return cfg

@@ -22,53 +22,36 @@ encoder half independent of the network's own output, so it runs for all steps a
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import nn
 
+from keydance.kinematics import interpolate_pose, speed_factors
 from keydance.model.config import ModelConfig
 from keydance.model.controllers import FCController, TransformerController
-from keydance.skeleton import Skeleton
+from keydance.model.layers import CONTROL_STATS, POSE_STATS, CanonicalNet, mlp, scheduled_sampling
+from keydance.model.layout import ROOT_OUT, Layout, state_out
+from keydance.skeleton import PART_NAMES, Skeleton
 
-STAT_KEYS = ("local_mean", "local_std", "dlocal_std", "root_std", "droot_std", "dfacing_std",
-             "vel_std", "vfac_mean", "vfac_std", "traj_std")
-
-
-def mlp(sizes: list[int], final_activation: bool = True) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2 or final_activation:
-            layers.append(nn.PReLU())
-    return nn.Sequential(*layers)
+STAT_KEYS = POSE_STATS + CONTROL_STATS
+#: Smooths the joint-speed norm at zero, so the velocity-factor loss has gradients there.
+SPEED_EPS = 1e-8
 
 
-def rotate_y(v: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """(..., K, 3) rotated by (...,) radians about +Y (same convention as keydance.rotations)."""
-    c = torch.cos(angle)[..., None]
-    s = torch.sin(angle)[..., None]
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    return torch.stack([c * x + s * z, y, -s * x + c * z], -1)
+def next_frame(root_y, state_y, base: dict, stats: dict, state_layout: Layout) -> dict:
+    """The frame t+1 the decoders' outputs (B, ROOT_OUT.width), (B, state_layout.width) give:
+    offsets (in units of the offset statistics) added to ``base`` (local (B, J-1, 3), root
+    (B, 3), facing (B,)), velocities (B, J, 3) and contact logits (B, 4). Operators only, so
+    the numpy loop (``keydance.model.rollout``) runs it on arrays."""
+    r, s = ROOT_OUT.split(root_y), state_layout.split(state_y)
+    return {"root": base["root"] + r["root"] * stats["droot_std"],
+            "facing": base["facing"] + r["facing"] * stats["dfacing_std"][0],
+            "local": base["local"] + s["local"] * stats["dlocal_std"],
+            "vel": s["vel"] * stats["vel_std"], "contact_logits": s["contact_logits"]}
 
 
-def local_to_global(local: torch.Tensor, root: torch.Tensor, facing: torch.Tensor, root_index: int) -> torch.Tensor:
-    """(..., J-1, 3) root-relative facing-frame positions, (..., 3) root, (...,) facing -> (..., J, 3)."""
-    world = rotate_y(local, facing) + root[..., None, :]
-    r = root_index
-    return torch.cat([world[..., :r, :], root[..., None, :], world[..., r:, :]], -2)
-
-
-def register_stats(module: nn.Module, shapes: dict[str, tuple]) -> None:
-    """Normalisation statistics as buffers (saved in checkpoints): std ones, means zeros."""
-    for key, shape in shapes.items():
-        module.register_buffer(key, torch.ones(shape) if key.endswith("std") else torch.zeros(shape))
-
-
-def copy_stats(module: nn.Module, stats: dict, keys) -> None:
-    """Fill the statistics buffers ``keys`` of ``module`` from arrays (any array type)."""
-    for key in keys:
-        buf = getattr(module, key)
-        buf.copy_(torch.as_tensor(np.asarray(stats[key]), dtype=torch.float32).reshape(buf.shape))
+def interp_base(ctx: dict, i: int) -> dict:
+    """Step i's frame of the interpolation prior (``KeydanceNet.prepare``): local, root, facing."""
+    return {"local": ctx["interp"][:, i], "root": ctx["centre"][:, i], "facing": ctx["interp_facing"][:, i]}
 
 
 class _Frames:
@@ -81,38 +64,31 @@ class _Frames:
         return self.x[:, i]
 
 
-class KeydanceNet(nn.Module):
+class KeydanceNet(CanonicalNet):
     # True (the default): per-frame views made once before the loop; False: sliced every frame
     # (the plain reference path; same numbers, see tests/test_train.py).
     unbind_steps = True
+    stat_keys = STAT_KEYS
 
     def __init__(self, cfg: ModelConfig, skeleton: Skeleton):
-        super().__init__()
+        super().__init__(skeleton)
         self.cfg = cfg
-        J = skeleton.num_joints
-        self.J = J
-        self.root_index = skeleton.root_index
+        J = self.J
         # (5, J), rows sum to 1; bones (B, 2) child/parent; the four foot-contact joints.
         self.register_buffer("part_weights", torch.tensor(skeleton.part_weights(), dtype=torch.float32))
         self.register_buffer("bone_index", torch.tensor(skeleton.bones, dtype=torch.long))
         self.register_buffer("contact_index", torch.tensor(skeleton.contact_indices, dtype=torch.long))
-        register_stats(self, self._stat_shapes())
+        self.register_stats()
+        self.state_layout = state_out(skeleton)
         e1, e2 = cfg.enc_hidden
-        d1, d2 = cfg.dec_hidden
         H = cfg.lstm_hidden
-        state_dim = (J - 1) * 3 + 3 + 2 + 4
-        self.state_encoder = mlp([state_dim + (((J - 1) * 3) if cfg.interp_prior else 0), e1, e2])
+        pose, contacts, parts = (J - 1) * 3, len(skeleton.contacts), len(PART_NAMES)
+        # state: p^b, p^r, (cos, sin) o^r, c_t (and the interpolated p^b with the prior)
+        self.state_encoder = mlp([pose + 3 + 2 + contacts + (pose if cfg.interp_prior else 0), e1, e2])
         self.velocity_encoder = mlp([J * 3, e1, e2])
-        self.target_controller = mlp([(J - 1) * 3 + 3 + 2, e1, e2])
-
-        def controller(in_dim: int):
-            if cfg.condition_fc:
-                return FCController(in_dim, cfg.window, cfg.d_model, cfg.ctrl_out)
-            return TransformerController(in_dim, cfg.window, cfg.d_model, cfg.tf_heads, cfg.tf_ff,
-                                         cfg.tf_layers, cfg.ctrl_out)
-
-        self.trajectory_controller = controller(3)
-        self.velocity_factor_controller = None if cfg.no_vfac else controller(5)
+        self.target_controller = mlp([pose + 3 + 2, e1, e2])
+        self.trajectory_controller = self._controller(3)
+        self.velocity_factor_controller = None if cfg.no_vfac else self._controller(parts)
         lstm1_in = 2 * e2 + cfg.ctrl_out * (1 if cfg.no_vfac else 2)
         if cfg.one_lstm:
             # One LSTM takes everything, the target embedding and position encoding included.
@@ -123,33 +99,29 @@ class KeydanceNet(nn.Module):
             self.lstm1 = nn.LSTMCell(lstm1_in, H)
             self.lstm2 = nn.LSTMCell(H + e2, H)
             self.position_encoder = nn.Linear(4, H + e2)
-        self.root_out = 3 + 1 + 3  # root offset, facing offset, root velocity
-        self.state_out = (J - 1) * 3 + J * 3 + 4  # local offset, velocities, contact logits
+        self.root_out, self.state_out = ROOT_OUT.width, self.state_layout.width
         if cfg.one_decoder:
             self.root_decoder = None
-            self.state_decoder = nn.Sequential(mlp([H, d1, d2]), nn.Linear(d2, self.root_out + self.state_out))
+            self.state_decoder = self._decoder(self.root_out + self.state_out)
         else:
-            self.root_decoder = nn.Sequential(mlp([H, d1, d2]), nn.Linear(d2, self.root_out))
-            self.state_decoder = nn.Sequential(mlp([H, d1, d2]), nn.Linear(d2, self.state_out))
+            self.root_decoder = self._decoder(self.root_out)
+            self.state_decoder = self._decoder(self.state_out)
 
-    def _stat_shapes(self) -> dict[str, tuple]:
-        J = self.J
-        return dict(local_mean=(J - 1, 3), local_std=(J - 1, 3), dlocal_std=(J - 1, 3), root_std=(3,),
-                    droot_std=(3,), dfacing_std=(1,), vel_std=(J, 3), vfac_mean=(5,), vfac_std=(5,),
-                    traj_std=(3,))
+    def _controller(self, in_dim: int):
+        cfg = self.cfg
+        if cfg.condition_fc:
+            return FCController(in_dim, cfg.window, cfg.d_model, cfg.ctrl_out)
+        return TransformerController(in_dim, cfg.window, cfg.d_model, cfg.tf_heads, cfg.tf_ff,
+                                     cfg.tf_layers, cfg.ctrl_out)
 
-    def set_stats(self, stats: dict) -> None:
-        copy_stats(self, stats, STAT_KEYS)
+    def _decoder(self, out: int) -> nn.Sequential:
+        d1, d2 = self.cfg.dec_hidden
+        return nn.Sequential(mlp([self.cfg.lstm_hidden, d1, d2]), nn.Linear(d2, out))
 
     # ----- helpers -----
-    def to_global(self, local: torch.Tensor, root: torch.Tensor, facing: torch.Tensor) -> torch.Tensor:
-        """(..., J-1, 3), (..., 3), (...,) -> (..., J, 3)."""
-        return local_to_global(local, root, facing, self.root_index)
-
     def velocity_factors(self, vel: torch.Tensor) -> torch.Tensor:
         """(..., J, 3) -> (..., 5), differentiable (the norm is smoothed at zero)."""
-        speed = torch.sqrt((vel * vel).sum(-1) + 1e-8)
-        return speed @ self.part_weights.T
+        return speed_factors(vel, self.part_weights, SPEED_EPS)
 
     def _state_input(self, local, root, facing, contacts, interp_local=None):
         parts = [((local - self.local_mean) / self.local_std).flatten(-2), root / self.root_std,
@@ -162,7 +134,12 @@ class KeydanceNet(nn.Module):
     def prepare(self, batch: dict[str, torch.Tensor]) -> dict:
         """The per-transition half of ``forward``: everything that does not depend on the
         network's own output (controller encoders, target embedding, position code, the
-        interpolation prior), with the batch's tensors. Also used by ``keydance.model.rollout``."""
+        interpolation prior), with the batch's tensors. Also used by ``keydance.model.rollout``.
+
+        Adds: idx (N, u) and vidx (N, u) frame indices of each step's trajectory and factor
+        windows, centre (B, N, 3) target root at t+1, traj_memory / vf_memory (B, N, layers,
+        u, 2d) controller encodings, target_emb (B, e2), pos_code (B, N, width), and with the
+        prior interp (B, N, J-1, 3), interp_facing (B, N)."""
         cfg = self.cfg
         local, root, facing = batch["local"], batch["root"], batch["facing"]
         vfac = batch["vfac"]
@@ -174,8 +151,9 @@ class KeydanceNet(nn.Module):
         idx = (steps[:, None] + 1 + torch.arange(-h, h + 1, device=dev)[None]).clamp(0, N)  # (N, u)
         centre = root[:, 1:]  # (B, N, 3) target root at t+1
         traj_target = (root[:, idx] - centre[:, :, None]) / self.traj_std  # (B, N, u, 3)
-        ctx = dict(local=local, root=root, facing=facing, contacts=batch["contacts"], vel=batch["vel"], vfac=vfac,
-                   idx=idx, centre=centre, traj_memory=self.trajectory_controller.encode(traj_target))
+        ctx = {"local": local, "root": root, "facing": facing, "contacts": batch["contacts"], "vel": batch["vel"],
+               "vfac": vfac, "idx": idx, "centre": centre,
+               "traj_memory": self.trajectory_controller.encode(traj_target)}
         ctx["vidx"] = vidx = idx.clamp(min=1)
         if self.velocity_factor_controller is not None:
             vf_target = (vfac[:, vidx] - self.vfac_mean) / self.vfac_std
@@ -186,12 +164,51 @@ class KeydanceNet(nn.Module):
         a = (steps + 1).float() / N
         ctx["pos_code"] = self.position_encoder(torch.cat([centre / self.root_std, a[None, :, None].expand(B, N, 1)], -1))
         if cfg.interp_prior:
-            # The pose plain interpolation would give at t+1: local positions lerped between the
-            # keys, facing along the shorter arc, root on the given trajectory.
-            ctx["interp"] = local[:, :1] + (local[:, N:N + 1] - local[:, :1]) * a[None, :, None, None]  # (B, N, J-1, 3)
-            turn = torch.remainder(facing[:, N] - facing[:, 0] + torch.pi, 2 * torch.pi) - torch.pi
-            ctx["interp_facing"] = facing[:, :1] + turn[:, None] * a[None]  # (B, N)
+            # The pose plain interpolation would give at t+1 (the root is on the given trajectory).
+            ctx["interp"], ctx["interp_facing"] = interpolate_pose(local[:, :1], local[:, N:N + 1], facing[:, :1],
+                                                                   facing[:, N:N + 1], a[None])
         return ctx
+
+    def _per_frame(self, ctx: dict) -> dict:
+        """Step i's slices of the per-transition tensors, as ``x[i]``."""
+        frames = {k: ctx.get(k) for k in ("traj_memory", "vf_memory", "pos_code")}
+        if self.unbind_steps:
+            # One view per frame, made once: slicing [:, i] inside the loop costs, in the
+            # backward, a zero-filled (B, N, ...) gradient per frame (quadratic in N).
+            return {k: None if v is None else v.unbind(1) for k, v in frames.items()}
+        return {k: None if v is None else _Frames(v) for k, v in frames.items()}
+
+    def _features(self, i: int, cur: dict, ctx: dict, frames: dict, hist: dict) -> torch.Tensor:
+        """LSTM 1's input at step i: state and velocity encodings, the controllers' outputs on
+        the windows mixing the trajectory / factors produced so far with the given ones."""
+        interp = ctx["interp"][:, i] if self.cfg.interp_prior else None
+        state = self._state_input(cur["local"], cur["root"], cur["facing"], cur["contacts"], interp)
+        feats = [self.state_encoder(state), self.velocity_encoder((cur["vel"] / self.vel_std).flatten(-2))]
+        root, vfac = ctx["root"], ctx["vfac"]
+        mix = torch.stack([hist["root"][j] if j <= i else root[:, j] for j in ctx["idx"][i].tolist()], 1)
+        feats.append(self.trajectory_controller.decode((mix - ctx["centre"][:, i, None]) / self.traj_std,
+                                                       frames["traj_memory"][i]))
+        if self.velocity_factor_controller is not None:
+            vmix = torch.stack([hist["vfac"][j] if j <= i else vfac[:, j] for j in ctx["vidx"][i].tolist()], 1)
+            feats.append(self.velocity_factor_controller.decode((vmix - self.vfac_mean) / self.vfac_std,
+                                                                frames["vf_memory"][i]))
+        return torch.cat(feats, -1)
+
+    def _recur(self, x: torch.Tensor, target_emb: torch.Tensor, pos_code: torch.Tensor, hc: list) -> torch.Tensor:
+        """LSTM 1 (and 2) one step on; ``hc`` = [(h1, c1), (h2, c2)] is updated; returns the top output."""
+        if self.lstm2 is None:
+            hc[0] = self.lstm1(torch.cat([x, target_emb], -1) + pos_code, hc[0])
+            return hc[0][0]
+        hc[0] = self.lstm1(x, hc[0])
+        hc[1] = self.lstm2(torch.cat([hc[0][0], target_emb], -1) + pos_code, hc[1])
+        return hc[1][0]
+
+    def _decode(self, top: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, H) -> the root and state decoders' outputs (B, ROOT_OUT.width), (B, state width)."""
+        if self.root_decoder is None:
+            y = self.state_decoder(top)
+            return y[:, : self.root_out], y[:, self.root_out:]
+        return self.root_decoder(top), self.state_decoder(top)
 
     def forward(self, batch: dict[str, torch.Tensor], beta: float = 0.0,
                 generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
@@ -205,89 +222,34 @@ class KeydanceNet(nn.Module):
         Returns (B, N, ...) for frames 1..N: local, root, facing, contacts, contact_logits, vel,
         positions (global, canonical), vfac (from position differences).
         """
-        cfg = self.cfg
         ctx = self.prepare(batch)
-        local, root, facing = ctx["local"], ctx["root"], ctx["facing"]
-        contacts, vel, vfac = ctx["contacts"], ctx["vel"], ctx["vfac"]
-        idx, vidx, centre = ctx["idx"], ctx["vidx"], ctx["centre"]
-        traj_memory, vf_memory = ctx["traj_memory"], ctx.get("vf_memory")
-        target_emb, pos_code = ctx["target_emb"], ctx["pos_code"]
-        interp, interp_facing = ctx.get("interp"), ctx.get("interp_facing")
-        B, N1 = root.shape[:2]
-        N = N1 - 1
-        dev = root.device
-        H = cfg.lstm_hidden
-        if self.unbind_steps:
-            # One view per frame, made once: slicing [:, i] inside the loop costs, in the
-            # backward, a zero-filled (B, N, ...) gradient per frame (quadratic in N).
-            traj_memory, pos_code = traj_memory.unbind(1), pos_code.unbind(1)
-            vf_memory = vf_memory.unbind(1) if vf_memory is not None else None
-        else:
-            traj_memory, pos_code = _Frames(traj_memory), _Frames(pos_code)
-            vf_memory = _Frames(vf_memory) if vf_memory is not None else None
-        h1 = c1 = root.new_zeros(B, H)
-        h2 = c2 = root.new_zeros(B, H)
-        cur = dict(local=local[:, 0], root=root[:, 0], facing=facing[:, 0], contacts=contacts[:, 0], vel=vel[:, 0])
+        frames = self._per_frame(ctx)
+        stats = self.stats()
+        keys = ("local", "root", "facing", "contacts", "vel")
+        B, N = ctx["root"].shape[0], ctx["root"].shape[1] - 1
+        zeros = ctx["root"].new_zeros(B, self.cfg.lstm_hidden)
+        hc = [(zeros, zeros), (zeros, zeros)]
+        cur = {k: ctx[k][:, 0] for k in keys}
         cur_global = self.to_global(cur["local"], cur["root"], cur["facing"])
-        root_hist = [cur["root"]]  # the trajectory produced so far (inputs of each step)
-        vf_hist = [vfac[:, 0]]
+        hist = {"root": [cur["root"]], "vfac": [ctx["vfac"][:, 0]]}  # the controls produced so far
         outs = {k: [] for k in ("local", "root", "facing", "contacts", "contact_logits", "vel")}
         for i in range(N):
-            state = self._state_input(cur["local"], cur["root"], cur["facing"], cur["contacts"],
-                                      interp[:, i] if cfg.interp_prior else None)
-            feats = [self.state_encoder(state), self.velocity_encoder((cur["vel"] / self.vel_std).flatten(-2))]
-            w = idx[i].tolist()
-            mix = torch.stack([root_hist[j] if j <= i else root[:, j] for j in w], 1)
-            feats.append(self.trajectory_controller.decode((mix - centre[:, i, None]) / self.traj_std, traj_memory[i]))
-            if self.velocity_factor_controller is not None:
-                vmix = torch.stack([vf_hist[j] if j <= i else vfac[:, j] for j in vidx[i].tolist()], 1)
-                feats.append(self.velocity_factor_controller.decode((vmix - self.vfac_mean) / self.vfac_std,
-                                                                    vf_memory[i]))
-            x = torch.cat(feats, -1)
-            if self.lstm2 is None:
-                h1, c1 = self.lstm1(torch.cat([x, target_emb], -1) + pos_code[i], (h1, c1))
-                top = h1
-            else:
-                h1, c1 = self.lstm1(x, (h1, c1))
-                h2, c2 = self.lstm2(torch.cat([h1, target_emb], -1) + pos_code[i], (h2, c2))
-                top = h2
-            if self.root_decoder is None:
-                y = self.state_decoder(top)
-                ry, sy = y[:, : self.root_out], y[:, self.root_out:]
-            else:
-                ry, sy = self.root_decoder(top), self.state_decoder(top)
-            J1 = (self.J - 1) * 3
-            if cfg.interp_prior:
-                base_local, base_root, base_facing = interp[:, i], centre[:, i], interp_facing[:, i]
-            else:  # offsets from the current frame (SPEC 8)
-                base_local, base_root, base_facing = cur["local"], cur["root"], cur["facing"]
-            nxt = dict(
-                root=base_root + ry[:, :3] * self.droot_std,
-                facing=base_facing + ry[:, 3] * self.dfacing_std[0],
-                local=base_local + sy[:, :J1].reshape(B, self.J - 1, 3) * self.dlocal_std,
-                vel=sy[:, J1:J1 + self.J * 3].reshape(B, self.J, 3) * self.vel_std,
-            )
-            logits = sy[:, J1 + self.J * 3:]
-            nxt["contacts"] = torch.sigmoid(logits)
-            for k in ("local", "root", "facing", "contacts", "vel"):
-                outs[k].append(nxt[k])
-            outs["contact_logits"].append(logits)
+            top = self._recur(self._features(i, cur, ctx, frames, hist), ctx["target_emb"], frames["pos_code"][i], hc)
+            # offsets from the interpolated pose (the prior) or from the current frame (SPEC 8)
+            base = interp_base(ctx, i) if self.cfg.interp_prior else cur
+            nxt = next_frame(*self._decode(top), base, stats, self.state_layout)
+            nxt["contacts"] = torch.sigmoid(nxt["contact_logits"])
+            for k, seq in outs.items():
+                seq.append(nxt[k])
+            nxt = {k: nxt[k] for k in keys}
             if beta > 0.0 and i + 1 < N:
-                use_gt = torch.rand(B, device=dev, generator=generator) < beta
-                m = use_gt.float()
-                nxt = {
-                    "local": torch.where(use_gt[:, None, None], local[:, i + 1], nxt["local"]),
-                    "root": torch.where(use_gt[:, None], root[:, i + 1], nxt["root"]),
-                    "facing": torch.where(use_gt, facing[:, i + 1], nxt["facing"]),
-                    "contacts": m[:, None] * contacts[:, i + 1] + (1 - m[:, None]) * nxt["contacts"],
-                    "vel": torch.where(use_gt[:, None, None], vel[:, i + 1], nxt["vel"]),
-                }
+                nxt = scheduled_sampling(nxt, {k: ctx[k][:, i + 1] for k in keys}, beta, generator)
             nxt_global = self.to_global(nxt["local"], nxt["root"], nxt["facing"])
-            root_hist.append(nxt["root"])
-            vf_hist.append(self.velocity_factors(nxt_global - cur_global))
+            hist["root"].append(nxt["root"])
+            hist["vfac"].append(self.velocity_factors(nxt_global - cur_global))
             cur, cur_global = nxt, nxt_global
         res = {k: torch.stack(v, 1) for k, v in outs.items()}
         res["positions"] = self.to_global(res["local"], res["root"], res["facing"])  # (B, N, J, 3)
-        key0 = self.to_global(local[:, 0], root[:, 0], facing[:, 0])[:, None]
+        key0 = self.to_global(ctx["local"][:, 0], ctx["root"][:, 0], ctx["facing"][:, 0])[:, None]
         res["vfac"] = self.velocity_factors(torch.diff(torch.cat([key0, res["positions"]], 1), dim=1))
         return res

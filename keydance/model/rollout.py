@@ -1,12 +1,8 @@
-"""The recurrent loop of ``KeydanceNet.forward`` in numpy, for inference at small batch sizes.
-
-At batch 1 every torch operation costs 10 to 20 us of dispatch (an ``addmm`` of a 64-wide layer
-took 12.7 us, the profiler says), and a generated frame is about 300 of them; numpy does the
-same small matrix products in 1 to 2 us. ``NumpyRollout`` runs exactly the loop of
-``KeydanceNet.forward`` (eval mode, no scheduled sampling) on the network's own weights; the
-per-transition half (controller encoders, target embedding, position code, interpolation prior)
-still runs in torch through ``KeydanceNet.prepare``. A test pins it to the torch forward.
-Transformer controllers only (the Condition-FC ablation uses the torch loop).
+"""``KeydanceNet.forward``'s recurrent loop in numpy (eval mode, no scheduled sampling), on the
+network's own weights, for inference at small batch sizes: returns the global positions
+(B, N, J, 3) of the forward's output, canonical frame. The per-transition half still runs in
+torch (``KeydanceNet.prepare``); Transformer controllers only (Condition-FC stays in torch).
+tests/test_fast.py pins it to the torch forward; why and how fast: docs/model.md.
 """
 
 from __future__ import annotations
@@ -18,7 +14,9 @@ import torch
 from torch import nn
 
 from keydance.features import positions_from_features
+from keydance.kinematics import speed_factors
 from keydance.model.controllers import TransformerController
+from keydance.model.network import SPEED_EPS, STAT_KEYS, interp_base, next_frame
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -88,11 +86,11 @@ class _Decoder:
         self.out = _lin(c.out)
         self.layers = []
         for blk in c.decoder:
-            self.layers.append(dict(
-                heads=blk.self_att.heads, q=_lin(blk.self_att.q), kv=_lin(blk.self_att.kv), proj=_lin(blk.self_att.proj),
-                cq=_lin(blk.cross_att.q), cproj=_lin(blk.cross_att.proj),
-                n1=_norm(blk.norm1), n2=_norm(blk.norm2), n3=_norm(blk.norm3),
-                ff1=_lin(blk.ff[0]), ff2=_lin(blk.ff[2])))
+            self.layers.append({
+                "heads": blk.self_att.heads, "q": _lin(blk.self_att.q), "kv": _lin(blk.self_att.kv), "proj": _lin(blk.self_att.proj),
+                "cq": _lin(blk.cross_att.q), "cproj": _lin(blk.cross_att.proj),
+                "n1": _norm(blk.norm1), "n2": _norm(blk.norm2), "n3": _norm(blk.norm3),
+                "ff1": _lin(blk.ff[0]), "ff2": _lin(blk.ff[2])})
 
     @staticmethod
     def _attend(q, kv, heads, proj):
@@ -138,13 +136,12 @@ def supported(net) -> bool:
     return isinstance(getattr(net, "trajectory_controller", None), TransformerController) and hasattr(net, "prepare")
 
 
-#: Up to this batch size ``keydance.inference.generate`` uses the numpy loop on CPU; measured
-#: per generated frame at N = 50: batch 1, 1.37 ms against 3.14 for torch; batch 8, 0.51
-#: against 0.64; at batch 256 torch's batched products win.
+#: Up to this batch size ``keydance.inference.generate`` uses the numpy loop on CPU (where it
+#: is faster than torch: docs/model.md).
 MAX_BATCH = 16
 
 
-def rollout_for(net) -> "NumpyRollout":
+def rollout_for(net) -> NumpyRollout:
     """The network's NumpyRollout, rebuilt whenever a parameter or buffer has changed."""
     version = tuple(t._version for t in (*net.parameters(), *net.buffers()))
     cached = getattr(net, "_numpy_rollout", None)
@@ -163,8 +160,8 @@ class NumpyRollout:
             raise ValueError("NumpyRollout needs Transformer controllers")
         self.net = net
         self.cfg = net.cfg
-        self.J = net.J
         self.r = net.root_index
+        self.state_layout = net.state_layout
         self.state_encoder = _mlp(net.state_encoder)
         self.velocity_encoder = _mlp(net.velocity_encoder)
         self.traj = _Decoder(net.trajectory_controller)
@@ -173,70 +170,62 @@ class NumpyRollout:
         self.lstm2 = None if net.lstm2 is None else _lstm(net.lstm2)
         self.root_decoder = None if net.root_decoder is None else _mlp(net.root_decoder)
         self.state_decoder = _mlp(net.state_decoder)
-        self.stats = {k: _np(getattr(net, k)) for k in ("local_mean", "local_std", "dlocal_std", "root_std",
-                                                         "droot_std", "dfacing_std", "vel_std", "vfac_mean",
-                                                         "vfac_std", "traj_std")}
-        self.part_weights_t = _np(net.part_weights).T.copy()
+        self.stats = {k: _np(getattr(net, k)) for k in STAT_KEYS}
+        self.part_weights = _np(net.part_weights)
+
+    def _features(self, i: int, cur: dict, ctx: dict, hist: dict) -> np.ndarray:
+        """``KeydanceNet._features``: LSTM 1's input at step i, (B, width)."""
+        st = self.stats
+        B = cur["root"].shape[0]
+        parts = [((cur["local"] - st["local_mean"]) / st["local_std"]).reshape(B, -1), cur["root"] / st["root_std"],
+                 np.cos(cur["facing"])[:, None], np.sin(cur["facing"])[:, None], cur["contacts"]]
+        if self.cfg.interp_prior:
+            parts.append(((ctx["interp"][:, i] - st["local_mean"]) / st["local_std"]).reshape(B, -1))
+        feats = [_run(self.state_encoder, np.concatenate(parts, -1)),
+                 _run(self.velocity_encoder, (cur["vel"] / st["vel_std"]).reshape(B, -1))]
+        root, vfac = ctx["root"], ctx["vfac"]
+        mix = np.stack([hist["root"][j] if j <= i else root[:, j] for j in ctx["idx"][i]], 1)
+        feats.append(self.traj((mix - ctx["centre"][:, i, None]) / st["traj_std"], ctx["traj_memory"][:, i]))
+        if self.vfac is not None:
+            vmix = np.stack([hist["vfac"][j] if j <= i else vfac[:, j] for j in ctx["vidx"][i]], 1)
+            feats.append(self.vfac((vmix - st["vfac_mean"]) / st["vfac_std"], ctx["vf_memory"][:, i]))
+        return np.concatenate(feats, -1)
+
+    def _recur(self, x: np.ndarray, target_emb: np.ndarray, pos_code: np.ndarray, hc: list) -> np.ndarray:
+        """``KeydanceNet._recur``: the LSTMs one step on, ``hc`` updated; the top output (B, H)."""
+        if self.lstm2 is None:
+            hc[0] = _lstm_step(self.lstm1, np.concatenate([x, target_emb], -1) + pos_code, *hc[0])
+            return hc[0][0]
+        hc[0] = _lstm_step(self.lstm1, x, *hc[0])
+        hc[1] = _lstm_step(self.lstm2, np.concatenate([hc[0][0], target_emb], -1) + pos_code, *hc[1])
+        return hc[1][0]
+
+    def _decode(self, top: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.root_decoder is None:
+            y = _run(self.state_decoder, top)
+            return y[:, :self.net.root_out], y[:, self.net.root_out:]
+        return _run(self.root_decoder, top), _run(self.state_decoder, top)
 
     def __call__(self, batch: dict[str, torch.Tensor]) -> np.ndarray:
         with torch.inference_mode():
             ctx = {k: (_np(v) if isinstance(v, torch.Tensor) and v.is_floating_point() else v)
                    for k, v in self.net.prepare(batch).items()}
-        st, cfg, J = self.stats, self.cfg, self.J
-        local, root, facing = ctx["local"], ctx["root"], ctx["facing"]
-        vfac, idx, vidx = ctx["vfac"], ctx["idx"].tolist(), ctx["vidx"].tolist()
-        B, N1 = root.shape[:2]
-        N = N1 - 1
-        centre = root[:, 1:]
-        H = cfg.lstm_hidden
-        h1 = c1 = np.zeros((B, H), np.float32)
-        h2 = c2 = np.zeros((B, H), np.float32)
-        cur_local, cur_root, cur_facing = local[:, 0], root[:, 0], facing[:, 0]
-        cur_contacts, cur_vel = ctx["contacts"][:, 0], ctx["vel"][:, 0]
-        cur_global = positions_from_features(cur_root, cur_facing, cur_local, self.r)
-        root_hist, vf_hist = [cur_root], [vfac[:, 0]]
-        out = np.zeros((B, N, J, 3), np.float32)
-        J1 = (J - 1) * 3
+        ctx["idx"], ctx["vidx"] = ctx["idx"].tolist(), ctx["vidx"].tolist()
+        B, N = ctx["root"].shape[0], ctx["root"].shape[1] - 1
+        zeros = np.zeros((B, self.cfg.lstm_hidden), np.float32)
+        hc = [(zeros, zeros), (zeros, zeros)]
+        cur = {k: ctx[k][:, 0] for k in ("local", "root", "facing", "contacts", "vel")}
+        cur_global = positions_from_features(cur["root"], cur["facing"], cur["local"], self.r)
+        hist = {"root": [cur["root"]], "vfac": [ctx["vfac"][:, 0]]}
+        out = np.zeros((B, N, self.net.J, 3), np.float32)
         for i in range(N):
-            parts = [((cur_local - st["local_mean"]) / st["local_std"]).reshape(B, -1), cur_root / st["root_std"],
-                     np.cos(cur_facing)[:, None], np.sin(cur_facing)[:, None], cur_contacts]
-            if cfg.interp_prior:
-                parts.append(((ctx["interp"][:, i] - st["local_mean"]) / st["local_std"]).reshape(B, -1))
-            feats = [_run(self.state_encoder, np.concatenate(parts, -1)),
-                     _run(self.velocity_encoder, (cur_vel / st["vel_std"]).reshape(B, -1))]
-            mix = np.stack([root_hist[j] if j <= i else root[:, j] for j in idx[i]], 1)
-            feats.append(self.traj((mix - centre[:, i, None]) / st["traj_std"], ctx["traj_memory"][:, i]))
-            if self.vfac is not None:
-                vmix = np.stack([vf_hist[j] if j <= i else vfac[:, j] for j in vidx[i]], 1)
-                feats.append(self.vfac((vmix - st["vfac_mean"]) / st["vfac_std"], ctx["vf_memory"][:, i]))
-            x = np.concatenate(feats, -1)
-            if self.lstm2 is None:
-                h1, c1 = _lstm_step(self.lstm1, np.concatenate([x, ctx["target_emb"]], -1) + ctx["pos_code"][:, i],
-                                    h1, c1)
-                top = h1
-            else:
-                h1, c1 = _lstm_step(self.lstm1, x, h1, c1)
-                h2, c2 = _lstm_step(self.lstm2, np.concatenate([h1, ctx["target_emb"]], -1) + ctx["pos_code"][:, i],
-                                    h2, c2)
-                top = h2
-            if self.root_decoder is None:
-                y = _run(self.state_decoder, top)
-                ry, sy = y[:, :self.net.root_out], y[:, self.net.root_out:]
-            else:
-                ry, sy = _run(self.root_decoder, top), _run(self.state_decoder, top)
-            if cfg.interp_prior:
-                base_local, base_root, base_facing = ctx["interp"][:, i], centre[:, i], ctx["interp_facing"][:, i]
-            else:
-                base_local, base_root, base_facing = cur_local, cur_root, cur_facing
-            cur_root = base_root + ry[:, :3] * st["droot_std"]
-            cur_facing = base_facing + ry[:, 3] * st["dfacing_std"][0]
-            cur_local = base_local + sy[:, :J1].reshape(B, J - 1, 3) * st["dlocal_std"]
-            cur_vel = sy[:, J1:J1 + J * 3].reshape(B, J, 3) * st["vel_std"]
-            cur_contacts = _sigmoid(sy[:, J1 + J * 3:])
-            nxt_global = positions_from_features(cur_root, cur_facing, cur_local, self.r)
+            top = self._recur(self._features(i, cur, ctx, hist), ctx["target_emb"], ctx["pos_code"][:, i], hc)
+            base = interp_base(ctx, i) if self.cfg.interp_prior else cur
+            cur = next_frame(*self._decode(top), base, self.stats, self.state_layout)
+            cur["contacts"] = _sigmoid(cur["contact_logits"])
+            nxt_global = positions_from_features(cur["root"], cur["facing"], cur["local"], self.r)
             out[:, i] = nxt_global
-            root_hist.append(cur_root)
-            speed = np.sqrt(((nxt_global - cur_global) ** 2).sum(-1) + 1e-8)
-            vf_hist.append(speed @ self.part_weights_t)
+            hist["root"].append(cur["root"])
+            hist["vfac"].append(speed_factors(nxt_global - cur_global, self.part_weights, SPEED_EPS))
             cur_global = nxt_global
         return out

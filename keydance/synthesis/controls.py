@@ -7,8 +7,8 @@ control here is an array over those T frames, world frame, Y up, cm:
 - trajectory: (T, 3) root-joint positions (the skeleton's ``root``), cm;
 - factors: (T, 5) velocity factors (cm/frame) in ``PART_NAMES`` order; frame 0 is not a control.
 
-Trajectory specs (``make_trajectory``), a base optionally followed by ``+``-joined height
-profiles, e.g. ``spline+jump:30``:
+Trajectory specs (``make_trajectory``; the shapes are drawn by ``keydance.synthesis.paths``), a
+base optionally followed by ``+``-joined height profiles, e.g. ``spline+jump:30``:
 
 - ``clip``: the reference clip's own root path between the keyframes (all keyframes from one
   clip, increasing frames); a segment whose length differs from its frame gap in the clip is
@@ -43,6 +43,7 @@ import numpy as np
 
 from keydance.errors import KeydanceError
 from keydance.skeleton import PART_NAMES
+from keydance.synthesis import paths
 
 MIN_LENGTH = 5
 MAX_LENGTH = 400
@@ -199,13 +200,6 @@ def read_velocity_curve(path: str | os.PathLike, T: int, default: np.ndarray) ->
 
 # ----------------------------------------------------------------------------- trajectories
 
-def _left(direction_xz: np.ndarray) -> np.ndarray:
-    """(..., 2) x, z direction -> (..., 2) unit vector to its left (Y up; facing +Z, left is +X)."""
-    d = np.stack([direction_xz[..., 1], -direction_xz[..., 0]], -1)
-    n = np.linalg.norm(d, axis=-1, keepdims=True)
-    return d / np.where(n < 1e-9, 1.0, n)
-
-
 def _parse_number(text: str, spec: str) -> float:
     try:
         v = float(text)
@@ -214,73 +208,6 @@ def _parse_number(text: str, spec: str) -> float:
     if not np.isfinite(v):
         raise KeydanceError(f"trajectory {spec!r}: {text!r} is not a finite number")
     return v
-
-
-def _line(key_roots: np.ndarray, key_frames: np.ndarray) -> np.ndarray:
-    t = np.arange(key_frames[-1] + 1)
-    return np.stack([np.interp(t, key_frames, key_roots[:, c]) for c in range(3)], -1)
-
-
-def _spline(key_roots: np.ndarray, key_frames: np.ndarray) -> np.ndarray:
-    out = _line(key_roots, key_frames)
-    if len(key_frames) >= 3:
-        from scipy.interpolate import CubicSpline
-
-        t = np.arange(key_frames[-1] + 1)
-        cs = CubicSpline(key_frames, key_roots[:, [0, 2]], bc_type="natural")
-        out[:, [0, 2]] = cs(t)
-    return out
-
-
-def _arc(key_roots: np.ndarray, key_frames: np.ndarray, radius: float, key_facing: np.ndarray) -> np.ndarray:
-    if radius == 0:
-        raise KeydanceError("trajectory arc radius must not be 0 (use 'line' for a straight path)")
-    out = _line(key_roots, key_frames)
-    r = abs(radius)
-    for i in range(len(key_frames) - 1):
-        f0, f1 = key_frames[i], key_frames[i + 1]
-        a = np.arange(f1 - f0 + 1) / (f1 - f0)
-        p0, p1 = key_roots[i, [0, 2]], key_roots[i + 1, [0, 2]]
-        chord = p1 - p0
-        c = float(np.linalg.norm(chord))
-        if c < 1.0:
-            # Back to the same place: a full loop, starting in the keyframe's facing direction.
-            fwd = np.array([np.sin(key_facing[i]), np.cos(key_facing[i])])
-            centre = p0 + np.sign(radius) * r * _left(fwd)
-            start = np.arctan2(*(p0 - centre)[::-1])
-            sweep = 2 * np.pi * np.sign(radius) * -1.0
-        else:
-            if r < c / 2 - 1e-9:
-                raise KeydanceError(f"trajectory arc:{radius:g}: keyframes {i + 1} and {i + 2} are {c:.1f} cm apart, "
-                                    f"more than the arc's diameter {2 * r:.1f} cm; use a radius of at least "
-                                    f"{c / 2:.1f} cm")
-            h = np.sqrt(max(r * r - (c / 2) ** 2, 0.0))
-            centre = (p0 + p1) / 2 + np.sign(radius) * h * _left(chord)
-            start = np.arctan2(*(p0 - centre)[::-1])
-            end = np.arctan2(*(p1 - centre)[::-1])
-            # The minor arc, turning the way the sign asks (left turns are clockwise in x-z atan2 terms).
-            sweep = np.angle(np.exp(1j * (end - start)))
-        ang = start + a * sweep
-        out[f0:f1 + 1, 0] = centre[0] + r * np.cos(ang)
-        out[f0:f1 + 1, 2] = centre[1] + r * np.sin(ang)
-    return out
-
-
-def _height_profile(kind: str, amount: float, frames: int | None, key_frames: np.ndarray) -> np.ndarray:
-    """(T,) height change: per segment a bump (jump) or dip (squat) over its middle frames."""
-    T = int(key_frames[-1]) + 1
-    out = np.zeros(T)
-    for i in range(len(key_frames) - 1):
-        f0, f1 = int(key_frames[i]), int(key_frames[i + 1])
-        n = f1 - f0
-        width = n if frames is None else min(int(frames), n)
-        s0 = f0 + (n - width) // 2
-        s = (np.arange(width + 1)) / width
-        if kind == "jump":
-            out[s0:s0 + width + 1] += amount * 4 * s * (1 - s)
-        else:
-            out[s0:s0 + width + 1] -= amount * (1 - np.cos(2 * np.pi * s)) / 2
-    return out
 
 
 def parse_trajectory_spec(spec: str) -> tuple[str | None, list[tuple[str, float, int | None]]]:
@@ -343,11 +270,11 @@ def make_trajectory(spec: str | None, key_roots: np.ndarray, key_frames: np.ndar
                                 "order; use spline, line, arc:R or a CSV file")
         path = np.array(clip_path, dtype=float, copy=True)
     elif base == "spline":
-        path = _spline(key_roots, key_frames)
+        path = paths.spline_path(key_roots, key_frames)
     elif base == "line":
-        path = _line(key_roots, key_frames)
+        path = paths.line_path(key_roots, key_frames)
     elif base.startswith("arc:"):
-        path = _arc(key_roots, key_frames, float(base[4:]), key_facing)
+        path = paths.arc_path(key_roots, key_frames, float(base[4:]), key_facing)
     else:
         path = read_trajectory_csv(base, T)
         far = np.linalg.norm(path[key_frames] - key_roots, axis=-1)
@@ -356,7 +283,7 @@ def make_trajectory(spec: str | None, key_roots: np.ndarray, key_frames: np.ndar
             warn(f"trajectory file passes {far[i]:.1f} cm from keyframe {i + 1}'s root ({x:.1f}, {y:.1f}, {z:.1f}) "
                  f"at frame {key_frames[i]}; the keyframe wins there, so the path jumps (the file is in world cm)")
     for kind, amount, frames in mods:
-        path[:, 1] += _height_profile(kind, amount, frames, key_frames)
+        path[:, 1] += paths.height_profile(kind, amount, frames, key_frames)
     resolved = "+".join([base] + [f"{k}:{a:g}" + (f":{f}" if f else "") for k, a, f in mods])
     return path, resolved
 
@@ -447,7 +374,7 @@ def perturb(trajectory: np.ndarray, factors: np.ndarray, key_frames: np.ndarray,
         chord = traj[f1, [0, 2]] - traj[f0, [0, 2]]
         if np.linalg.norm(chord) < 1.0:
             chord = np.array([np.sin(key_facing[i]), np.cos(key_facing[i])])
-        side = _left(chord)
+        side = paths.left_of(chord)
         off = rng.uniform(-lateral_cm, lateral_cm) * np.sin(np.pi * a)
         traj[f0:f1 + 1, 0] += off * side[0]
         traj[f0:f1 + 1, 2] += off * side[1]

@@ -1,11 +1,7 @@
 """Follow the velocity-factor controls: a short optimisation after the network (inference only).
 
-The network reads the velocity factors but, trained with a regression loss, it moves every part
-more slowly than asked (mean regression): on held-out melody clips at N = 50 its arms ran 1.2 to
-2.6 cm/frame under the ground truth's factors, and only a quarter of the transitions met the
-paper's AVF threshold of 1 cm/frame. The factors are a control, so the output should obey them,
-as its root obeys the trajectory. ``follow_factors`` moves the non-root joints of frames
-k1+1..k2-1 (the keyframes and the root stay where they are) to minimise
+``follow_factors`` moves the non-root joints of frames k1+1..k2-1 of (B, N+1, J, 3) transitions
+(the keyframes and the root stay where they are) to minimise
 
     mean (f_t^i(X) - f*_t^i)^2                           factors of the motion vs the controls
   + bones  * mean (|bone_b(X)| - |bone_b(X_net)|)^2      keep the network's bone lengths
@@ -13,25 +9,19 @@ k1+1..k2-1 (the keyframes and the root stay where they are) to minimise
   + smooth * mean |second difference of (X - X_net)|^2   a smooth correction, no added jitter
   + stay   * mean |X - X_net|^2                          stay near the network's motion
 
-with Adam for a fixed number of steps. "Planted" is the features' contact rule applied to the
-network's motion. The weights were chosen with ``benchmarks/bench_follow.py`` (shipped melody
-model, four held-out clips): smooth = 0.5 keeps the mean joint acceleration at the ground
-truth's level (ratio 0.95 to 1.03 over N = 10..150; the network alone is at 0.52 to 1.08, i.e.
-too still on long transitions) while taking AVF from 0.09-0.31 to 0.89-0.92; feet = 4 takes the
-skating of the motion's own planted feet from 0.82 to 0.42 cm/frame at N = 50 (0.81 with
-feet = 0) at no cost in factors or LRP; 60 steps at lr 1 cm come within 0.1 cm/frame of what
-150 steps at lr 0.5 reach. Its effect on LRP is small and mixed (28.4 -> 24.6 cm at N = 10,
-67.9 -> 68.6 at N = 50, 89.0 -> 91.4 at N = 150): the README shows the network-only and the
-followed rows of every model.
+with Adam in numpy for a fixed number of steps, the gradient written out by hand
+(``FollowObjective``). "Planted" is ``kinematics.foot_contacts`` on the network's motion. Why the
+step exists, how the weights were chosen and why the gradient is hand-written: docs/follow.md.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from keydance.kinematics import bone_lengths, foot_contacts
 from keydance.skeleton import Skeleton
 
-#: Defaults chosen by the measurement in the module docstring.
+#: Defaults, chosen by the measurements in docs/follow.md.
 ITERATIONS = 60
 SMOOTH = 0.5
 BONES = 1.0
@@ -45,59 +35,53 @@ def follow_factors(positions: np.ndarray, factors: np.ndarray, skeleton: Skeleto
                    feet: float = FEET, stay: float = STAY, lr: float = LEARNING_RATE) -> np.ndarray:
     """positions: (B, N+1, J, 3) global cm, frames k1..k2 (frames 0 and N are the keyframes);
     factors: (B, N, 5) target velocity factors of frames k1+1..k2 (cm/frame).
-    Returns the adjusted positions, same shape; frames 0 and N and the root joint unchanged.
-
-    The gradient is written out by hand (``objective_and_gradient``) and Adam runs in numpy:
-    measured at batch 1, N = 50 (CPU time, one thread, loaded machine), the same objective with
-    torch autograd and torch.optim.Adam cost 2.0 ms per step against 0.34 ms here, which at 60
-    steps would have added 2.4 ms per generated frame. A test checks the gradient against
-    torch autograd."""
+    Returns the adjusted positions, same shape; frames 0 and N and the root joint unchanged."""
     positions = np.asarray(positions, np.float64)
-    B, n1, J, _ = positions.shape
-    if n1 < 3 or iterations <= 0:
+    if positions.shape[1] < 3 or iterations <= 0:
         return positions.copy()
     x0 = positions.astype(np.float32)
     target = np.asarray(factors, np.float32)
-    problem = _Problem(x0, target, skeleton, smooth, bones, stay, feet)
+    objective = FollowObjective(x0, target, skeleton, smooth, bones, stay, feet)
     delta = np.zeros_like(x0[:, 1:-1])
     m = np.zeros_like(delta)
     v = np.zeros_like(delta)
     b1, b2, eps = 0.9, 0.999, 1e-8
     for step in range(1, iterations + 1):
-        _, grad = problem(delta, with_loss=False)
+        _, grad = objective(delta, with_loss=False)
         m *= b1
         m += (1 - b1) * grad
         v *= b2
         v += (1 - b2) * grad * grad
         delta -= (lr / (1 - b1 ** step)) * m / (np.sqrt(v / (1 - b2 ** step)) + eps)
     out = positions.copy()
-    out[:, 1:-1] += delta * problem.movable
+    out[:, 1:-1] += delta * objective.movable
     out[:, :, skeleton.root_index] = positions[:, :, skeleton.root_index]
     return out
 
 
-class _Problem:
-    """The objective of the module docstring and its gradient with respect to the offsets of
-    frames 1..N-1 (root entries masked to zero)."""
+class FollowObjective:
+    """The objective of the module docstring and its gradient with respect to the offsets
+    (B, N-1, J, 3) of frames 1..N-1 (root entries masked to zero).
+
+    x0: (B, N+1, J, 3) float32 network positions, cm; target: (B, N, 5) float32 factors of frames
+    1..N, cm/frame."""
 
     def __init__(self, x0, target, skeleton: Skeleton, smooth: float, bones: float, stay: float,
                  feet: float = 0.0):
-        from keydance.evaluate.metrics import contact_labels
-
         J = x0.shape[2]
         self.x0, self.target = x0, target
         self.smooth, self.bones, self.stay, self.feet = smooth, bones, stay, feet
         # Feet the network planted (the features' contact rule on its motion) stay planted:
         # their horizontal speed at those frames is penalised.
         self.feet_idx = np.asarray(skeleton.contact_indices)
-        planted = contact_labels(x0.astype(np.float64), skeleton)[:, 1:].astype(np.float32)  # (B, N, 4)
+        planted = foot_contacts(x0.astype(np.float64), skeleton)[:, 1:].astype(np.float32)  # (B, N, 4)
         self.planted = planted / max(planted.size, 1)
         self.weights = skeleton.part_weights().T.astype(np.float32)  # (J, 5)
         b = skeleton.bones  # (child, parent) pairs; each joint is the child of one bone at most
         self.child, self.parent = b[:, 0], b[:, 1]
         self.parent_onehot = np.zeros((len(b), J), np.float32)
         self.parent_onehot[np.arange(len(b)), self.parent] = 1.0
-        self.bone0 = np.linalg.norm(x0[:, :, self.child] - x0[:, :, self.parent], axis=-1)
+        self.bone0 = bone_lengths(x0, skeleton)  # (B, N+1, n_bones)
         self.movable = np.ones((J, 1), np.float32)
         self.movable[skeleton.root_index] = 0.0
 
@@ -105,7 +89,8 @@ class _Problem:
         d = np.zeros_like(self.x0)
         d[:, 1:-1] = delta * self.movable
         x = self.x0 + d
-        # Velocity factors against the controls.
+        # Velocity factors against the controls: ``kinematics.speed_factors`` with eps = 1e-6,
+        # written out because the gradient needs the speeds themselves.
         vel = x[:, 1:] - x[:, :-1]  # (B, N, J, 3)
         speed = np.sqrt((vel * vel).sum(-1) + 1e-6)
         err = speed @ self.weights - self.target  # (B, N, 5)
@@ -148,9 +133,9 @@ class _Problem:
 def objective_and_gradient(positions, factors, skeleton: Skeleton, delta, *, smooth: float = SMOOTH,
                            bones: float = BONES, stay: float = STAY, feet: float = FEET) -> tuple[float, np.ndarray]:
     """The objective at offsets ``delta`` (B, N-1, J, 3) and its gradient (for tests)."""
-    p = _Problem(np.asarray(positions, np.float32), np.asarray(factors, np.float32), skeleton, smooth, bones, stay,
-                 feet)
-    return p(np.asarray(delta, np.float32))
+    objective = FollowObjective(np.asarray(positions, np.float32), np.asarray(factors, np.float32), skeleton,
+                                smooth, bones, stay, feet)
+    return objective(np.asarray(delta, np.float32))
 
 
 def following(predict_fn, skeleton: Skeleton):

@@ -367,12 +367,3 @@ def foot_lock(positions: np.ndarray, contacts: np.ndarray, skeleton: Skeleton, k
             out[:, j, 2] += extra[:, 1]
     return out
 
-
-def foot_skating(positions: np.ndarray, contacts: np.ndarray, skeleton: Skeleton) -> float:
-    """Mean horizontal speed (cm/frame) of the four contact joints over the frames they are
-    labelled in contact. positions: (T, J, 3); contacts: (T, 4) 0/1. NaN with no contact."""
-    feet = positions[:, skeleton.contact_indices]
-    hspeed = np.linalg.norm(np.diff(feet[..., [0, 2]], axis=0), axis=-1)  # (T-1, 4), frames 1..T-1
-    c = contacts[1:]
-    n = c.sum()
-    return float((hspeed * c).sum() / n) if n > 0 else float("nan")

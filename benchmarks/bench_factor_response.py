@@ -1,0 +1,76 @@
+"""Factor response of a model: does the generated motion get faster when the velocity-factor
+control asks for it? For each scale s in 0.5 .. 2.0, every transition (keyframes k1, k1 + N of
+a held-out clip, its own root path) is generated with the clip's own factors times s, and the
+mean generated factor over the transition's frames is set against the mean requested one.
+
+    .venv/bin/python benchmarks/bench_factor_response.py [--checkpoint checkpoints/melody.pt]
+        [--data ../shared/data/melody] [--split val|test] [--length 50] [--follow]
+
+The network alone by default (``--follow`` adds the following step). ``--split`` picks the
+checkpoint's validation clips (for choosing) or its test clips (for reporting). Prints a table
+and the response slope: (generated at 1.5 - generated at 0.5) / (requested at 1.5 - requested at 0.5).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SCALES = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
+
+
+def main() -> int:
+    from keydance.checkpoint import load_checkpoint
+    from keydance.data.cache import find_clips
+    from keydance.synthesis.pipeline import synthesize
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", default=str(REPO / "checkpoints" / "melody.pt"))
+    ap.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "melody"))
+    ap.add_argument("--split", choices=("val", "test"), default="test")
+    ap.add_argument("--length", type=int, default=50)
+    ap.add_argument("--stride", type=int, default=100, help="frames between transition starts")
+    ap.add_argument("--per-clip", type=int, default=4, help="transitions per clip at most")
+    ap.add_argument("--follow", action="store_true", help="with the following step (default: network only)")
+    args = ap.parse_args()
+    warnings.simplefilter("ignore")  # out-of-range control warnings: scaled factors are meant to leave the range
+    ck = load_checkpoint(args.checkpoint)
+    # older checkpoints name clips with a short path hash: DANCE_C_2-32fdcd
+    names = {re.sub(r"-[0-9a-f]{6}$", "", n) for n, s in (ck.get("split") or {}).items() if s == args.split}
+    clips = [p for p in find_clips([args.data]) if (p.name if p.is_dir() else p.stem) in names]
+    if not clips:
+        sys.exit(f"bench_factor_response: none of the checkpoint's {args.split} clips is in {args.data}")
+    from keydance.io import load_motion
+
+    N = args.length
+    jobs = []
+    for p in clips:
+        T = load_motion(p).num_frames
+        starts = list(range(0, T - N - 1, args.stride))[: args.per_clip]
+        jobs += [(p, k) for k in starts]
+    print(f"{args.checkpoint}: {len(jobs)} transitions of N = {N} on {len(clips)} {args.split} clips, "
+          f"{'with' if args.follow else 'without'} the following step")
+    print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested |")
+    print("| --- | --- | --- | --- |")
+    rows = {}
+    for s in SCALES:
+        req, gen = [], []
+        for p, k in jobs:
+            r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], velocity_scale=s, follow=args.follow)
+            req.append(r.target_factors[1:N].mean())
+            gen.append(r.generated_factors[1:N].mean())
+        rows[s] = (float(np.mean(req)), float(np.mean(gen)))
+        print(f"| {s:g} | {rows[s][0]:.2f} | {rows[s][1]:.2f} | {rows[s][1] / rows[s][0]:.2f} |", flush=True)
+    slope = (rows[1.5][1] - rows[0.5][1]) / (rows[1.5][0] - rows[0.5][0])
+    print(f"response slope between scales 0.5 and 1.5: {slope:.2f} (1 = follows exactly, 0 = ignores the control)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""The model families keydance can train and load, by the ``kind`` their configs carry.
+
+A family registers itself where its last ingredient is defined: the paper's network
+("keydance", configs without a ``kind`` key) in ``keydance.losses``, the RMI baseline ("rmi")
+in ``keydance.baselines.rmi``. The training loop and checkpoint loading ask this registry;
+they never import a family themselves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from keydance.errors import KeydanceError
+from keydance.skeleton import Skeleton
+
+if TYPE_CHECKING:
+    import torch
+
+#: The kind of a config that names none: the paper's network.
+DEFAULT_KIND = "keydance"
+
+
+@dataclass(frozen=True)
+class ModelFamily:
+    """What the training loop and checkpoint loading need to know of a model: how to read its
+    config, build it, optimise it and score it. The loop itself is the same for every family."""
+
+    kind: str
+    config_from_dict: Callable[[dict], Any]
+    build_net: Callable[[Any, Skeleton], torch.nn.Module]  # (config, skeleton)
+    optimizer: Callable[[Any, Any], torch.optim.Optimizer]  # (parameters, config)
+    losses: Callable[[dict, dict, torch.nn.Module, Any], dict]  # (pred, batch, net, config)
+    beta: Callable[[Any, Any, int], float]  # (config, curriculum, epoch) -> scheduled-sampling probability
+    label: str = "train"  # the progress bar's
+
+
+_FAMILIES: dict[str, ModelFamily] = {}
+
+
+def register(family: ModelFamily) -> ModelFamily:
+    _FAMILIES[family.kind] = family
+    return family
+
+
+def kind_of(config: dict) -> str:
+    return config.get("kind", DEFAULT_KIND)
+
+
+def family_of(config: dict) -> ModelFamily:
+    """The registered family of a config dict (a checkpoint's ``config``, or ``cfg.to_dict()``)."""
+    kind = kind_of(config)
+    if kind not in _FAMILIES:
+        known = ", ".join(sorted(_FAMILIES)) or "none"
+        raise KeydanceError(f"model kind {kind!r} is not registered (registered: {known}); "
+                            f"import keydance.baselines to load a baseline's checkpoint")
+    return _FAMILIES[kind]
+
+
+def build_from_checkpoint(ck: dict):
+    """(net, config, skeleton) of a loaded checkpoint (``keydance.checkpoint.load_checkpoint``):
+    the family's network with the checkpoint's weights, in eval mode."""
+    family = family_of(ck["config"])
+    cfg = family.config_from_dict(ck["config"])
+    skeleton = Skeleton.from_dict(ck["skeleton"])
+    net = family.build_net(cfg, skeleton)
+    try:
+        net.load_state_dict(ck["model"])
+    except RuntimeError:
+        raise KeydanceError(f"{family.kind} checkpoint weights do not match its config") from None
+    net.eval()
+    return net, cfg, skeleton

@@ -1,0 +1,58 @@
+"""A training run's folder: its lock (one run per folder), config.json and metrics.jsonl, and the
+description of the machine that ran it."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from pathlib import Path
+
+from keydance.errors import KeydanceError, atomic_write
+
+
+def machine() -> str:
+    """CPU, core count and torch version, for the checkpoint's record."""
+    import torch
+
+    return f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, torch {torch.__version__}".strip()
+
+
+def hold_run_lock(run: Path):
+    """Hold RUN/.lock for as long as this process lives (an fcntl lock, so a killed run leaves
+    nothing that blocks the next); a second run on the same folder stops at once, naming the
+    process that holds it. Returns the open lock file (keep it referenced)."""
+    import fcntl
+    import socket
+
+    fh = open(run / ".lock", "a+")  # noqa: SIM115  (held open: the lock lasts as long as the file)
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        holder = fh.read().strip() or "another process"
+        fh.close()
+        raise KeydanceError(f"another training run holds this run folder ({holder}); wait for it or stop it", run) from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+    fh.flush()
+    return fh
+
+
+def start_run_logs(run: Path, cfg, resumed_at: int | None) -> None:
+    """Write RUN/config.json; on resume (at step ``resumed_at``), drop the RUN/metrics.jsonl
+    records of the steps after the checkpoint (they are replayed) and any line a kill cut."""
+    metrics_log = run / "metrics.jsonl"
+    with atomic_write(run / "config.json", "w") as fh:
+        fh.write(json.dumps(cfg.to_dict(), indent=1))
+    if resumed_at is not None and metrics_log.is_file():
+        keep = []
+        for line in metrics_log.read_text().splitlines():
+            try:
+                if json.loads(line)["step"] <= resumed_at:
+                    keep.append(line)
+            except (ValueError, KeyError):
+                pass
+        with atomic_write(metrics_log, "w") as fh:
+            fh.write("".join(x + "\n" for x in keep))
