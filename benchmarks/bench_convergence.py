@@ -48,8 +48,14 @@ def first_at(points, target: float):
     return next(((s, t, v) for s, t, v in points if v <= target), None)
 
 
-def launch(name: str, config: str, extra: list[str], cache: Path, out: Path, seed: int) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "keydance", "train", "--preset", "cpu", "--config", config, "--data", str(cache),
+def launch(name: str, config: str, extra: list[str], cache: Path, out: Path, seed: int,
+           procs: int = 1) -> subprocess.Popen:
+    """One `keydance train` of one thread per process; procs > 1 runs it under torchrun (DDP)."""
+    start = [sys.executable, "-m", "keydance"]
+    if procs > 1:
+        start = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={procs}",
+                 "-m", "keydance"]
+    cmd = [*start, "train", "--preset", "cpu", "--config", config, "--data", str(cache),
            "--out", str(out / name), "--threads", "1", "--seed", str(seed), "--quiet", *extra]
     print(f"{name}: {' '.join(cmd[1:])}", flush=True)
     log = open(out / f"{name}.log", "w")
@@ -81,6 +87,9 @@ def main() -> int:
     ap.add_argument("--config", default=str(REPO / "configs" / "melody-fast.json"), help="the new recipe")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sequential", action="store_true", help="one run after the other, not side by side")
+    ap.add_argument("--new-procs", type=int, default=1,
+                    help="processes of the new run (DDP over the cores; needs --sequential and a config "
+                         "whose train.batch_size is the per-process share)")
     args = ap.parse_args()
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
@@ -94,7 +103,9 @@ def main() -> int:
     base_proc = launch("baseline", *arms["baseline"], cache, out, args.seed)
     if args.sequential and base_proc.wait():
         sys.exit(f"bench_convergence: the baseline run failed; see {out / 'baseline.log'}")
-    new_proc = launch("new", *arms["new"], cache, out, args.seed)
+    if args.new_procs > 1 and not args.sequential:
+        sys.exit("bench_convergence: --new-procs needs --sequential (the cores are the new run's)")
+    new_proc = launch("new", *arms["new"], cache, out, args.seed, procs=args.new_procs)
     # The new recipe may train on past the target (its step budget is the long run's): it is
     # stopped once the baseline has set the target and the new run has reached it, or once it
     # has trained as long as the baseline did without reaching it.
@@ -114,7 +125,7 @@ def main() -> int:
         if done_new or first_at(new_curve, target) or (new_curve and new_curve[-1][1] > base_time):
             break
     if not done_new:
-        new_proc.terminate()  # its last checkpoint stays: `keydance train --resume --out OUT/new` continues it
+        new_proc.terminate()  # its last checkpoint stays: `keydance train --resume --out OUT/new` goes on
         new_proc.wait()
     runs = {name: curve(out / name) for name in arms}
     for name, pts in runs.items():

@@ -29,12 +29,12 @@ from keydance.synthesis.follow import FEET, ITERATIONS, LEARNING_RATE, SMOOTH  #
 
 def main() -> None:
     from keydance.checkpoint import build_model, load_checkpoint
-    from keydance.evaluate.metrics import concat, transition_metrics
+    from keydance.metrics import concat, transition_metrics
     from keydance.kinematics import foot_contacts as contact_labels
     from keydance.kinematics import foot_skating as _skate
     from keydance.kinematics import velocity_factors_of
     from keydance.evaluate.protocol import window_starts
-    from keydance.inference import model_predict_fn
+    from keydance.synthesis.inference import model_predict_fn
     from keydance.io import load_motion
     from keydance.synthesis.follow import follow_factors
 

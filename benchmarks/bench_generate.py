@@ -1,6 +1,6 @@
 """Generation speed: milliseconds per generated frame at batch 1 and frames per second at batch
 256, on CPU (and on CUDA when available), for a checkpoint (default: the shipped melody model),
-through ``keydance.inference.generate`` on real requests, with and without the
+through ``keydance.synthesis.inference.generate`` on real requests, with and without the
 velocity-factor following step (on by default in keydance). The paper reports 8.5 ms per frame
 on an RTX 2080 Ti.
 
@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 def real_requests(skel, B: int, N: int, data: Path) -> list:
     """B transitions of N frames from one held-out melody clip, its own controls (SPEC 7)."""
     from keydance.features import motion_features
-    from keydance.inference import requests_from_motion
+    from keydance.synthesis.inference import requests_from_motion
     from keydance.io import load_motion
 
     m = load_motion(data, skeleton=skel)
@@ -38,7 +38,7 @@ def real_requests(skel, B: int, N: int, data: Path) -> list:
 def time_generation(net, skel, reqs, device, repeats: int, follow: bool) -> float:
     """Best wall time of ``inference.generate`` (canonical frame, network, keyframe ramp and,
     with ``follow``, the velocity-factor following step) over ``repeats`` calls."""
-    from keydance.inference import generate
+    from keydance.synthesis.inference import generate
 
     generate(net, reqs, skel, device=device, follow=follow)  # warm-up
     best = float("inf")

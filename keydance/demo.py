@@ -13,17 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-import keydance
 from keydance.errors import KeydanceError
 
 #: Where the repository keeps its trained model (beside the package).
-DEFAULT_CHECKPOINT = Path(keydance.__file__).resolve().parents[1] / "checkpoints" / "melody.pt"
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "melody.pt"
 
 
 def run_demo(checkpoint: str | os.PathLike | None = None, out: str | os.PathLike = "keydance-demo",
              length: int = 100, gif: bool = True) -> list[Path]:
-    """Write demo.npz (demo.bvh for rotation skeletons), demo.gif, demo.html, trajectory.png and
-    velocity_factors.png into ``out``; returns the paths written."""
+    """Write demo.bvh (and demo.npz, the exact positions, for a points skeleton), demo.gif,
+    demo.html, trajectory.png and velocity_factors.png into ``out``; returns the paths written."""
     from keydance.checkpoint import load_checkpoint
     from keydance.motion import Motion
     from keydance.render.previews import write_previews
@@ -52,8 +51,9 @@ def run_demo(checkpoint: str | os.PathLike | None = None, out: str | os.PathLike
         raise KeydanceError("demo output must be a folder", out)
     out.mkdir(parents=True, exist_ok=True)
     result = synthesize(ck, [(clip, 0), (clip, n), (clip, 2 * n)], [n, n])
-    ext = ".bvh" if skel.kind == "rotations" else ".npz"
-    written = [result.save(out / f"demo{ext}")]
+    # A points skeleton's BVH has fixed bone lengths (keydance.synthesis.rig): the npz keeps the exact positions.
+    exts = [".bvh"] if skel.kind == "rotations" else [".npz", ".bvh"]
+    written = [result.save(out / f"demo{ext}") for ext in exts]
     written += write_previews(result, gif=out / "demo.gif" if gif else None, html=out / "demo.html", plots=out)
     (out / "summary.txt").write_text(
         f"keyframes: frames 0, {n}, {2 * n} of training clip {ex.get('name', '?')}; controls: its own root path "

@@ -1,5 +1,5 @@
 """Validation during training: fixed transitions of the validation clips, scored with the
-evaluation protocol's metrics (``keydance.evaluate.metrics``)."""
+evaluation protocol's metrics (``keydance.metrics``)."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ def validation_windows(clips, lengths, stride: int, cap: int):
 
 @torch.no_grad()
 def validate(net, skeleton: Skeleton, features, windows: dict, device) -> dict:
-    from keydance.evaluate.metrics import aggregate, transition_metrics
+    from keydance.metrics import aggregate, transition_metrics
 
     net.eval()
     res = {}

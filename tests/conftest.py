@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -115,3 +116,34 @@ def chain_bvh_text(mid_channels: str = "Yrotation Xrotation Zrotation") -> str:
         "1 2 3 0 0 90\t90 90 0\t0 0 4 0 0 90\t0 0 0\t0 0 0",
     ]
     return "\r\n".join(lines) + "\r\n"
+
+
+@contextmanager
+def torch_threads(n: int):
+    """torch on ``n`` CPU threads inside the block (small recurrent batches run fastest on one
+    thread, and the test machine is shared)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def world_positions_bvhio(path, names):
+    """(T, J, 3) world positions of a BVH file read by bvhio (a reader independent of keydance's),
+    in ``names`` order."""
+    import bvhio
+    import numpy as np
+
+    root = bvhio.readAsHierarchy(str(path))
+    layout = root.layout()
+    index = {j.Name: k for k, (j, _, _) in enumerate(layout)}
+    frames = len(root.Keyframes)
+    out = np.empty((frames, len(layout), 3))
+    for f in range(frames):
+        root.loadPose(f)
+        out[f] = [list(j.PositionWorld) for j, _, _ in layout]
+    return out[:, [index[n] for n in names]]

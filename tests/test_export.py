@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import CYPRUS_23, needs_data
+from conftest import CYPRUS_23, needs_data, torch_threads, world_positions_bvhio
 
 from keydance.errors import KeydanceError
 
@@ -17,13 +17,8 @@ CLIP = CYPRUS_23 / "Theodora_Pleased.bvh"
 
 @pytest.fixture(autouse=True, scope="module")
 def one_thread():
-    # Small recurrent batches run fastest on one thread, and the test machine is shared.
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    with torch_threads(1):
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -31,21 +26,6 @@ def clip():
     from keydance.io import load_motion
 
     return load_motion(CLIP)
-
-
-def _world_positions_bvhio(path, names):
-    """(T, J, 3) world positions from bvhio, in ``names`` order."""
-    import bvhio
-
-    root = bvhio.readAsHierarchy(str(path))
-    layout = root.layout()
-    index = {j.Name: k for k, (j, _, _) in enumerate(layout)}
-    frames = len(root.Keyframes)
-    out = np.empty((frames, len(layout), 3))
-    for f in range(frames):
-        root.loadPose(f)
-        out[f] = [list(j.PositionWorld) for j, _, _ in layout]
-    return out[:, [index[n] for n in names]]
 
 
 def test_bvh_round_trip_through_bvhio(tiny_cyprus, clip, tmp_path):
@@ -57,7 +37,7 @@ def test_bvh_round_trip_through_bvhio(tiny_cyprus, clip, tmp_path):
     skel = r.skeleton
     assert r.num_frames == 71 and r.key_frames.tolist() == [0, 30, 70]
     out = r.save(tmp_path / "dance.bvh")
-    world = _world_positions_bvhio(out, skel.joints)
+    world = world_positions_bvhio(out, skel.joints)
     assert world.shape == r.positions.shape
     gen_err = np.linalg.norm(world - r.positions, axis=-1)
     key_err = np.linalg.norm(world[r.key_frames] - clip.select(skel.joints)[frames], axis=-1)
@@ -94,13 +74,15 @@ def test_npz_and_json_layouts(tiny_cyprus, clip, tmp_path):
     assert js["key_frames"] == [0, 10] and js["skeleton"] == "cyprus"
 
 
-def test_bvh_refused_for_a_points_skeleton(tmp_path):
+def test_output_suffixes_for_a_points_skeleton(tmp_path):
+    """A points skeleton writes BVH too (on its rig: tests/test_point_bvh.py); unknown suffixes are refused."""
     from keydance.skeleton import get_skeleton
     from keydance.synthesis.export import check_output
 
-    with pytest.raises(KeydanceError, match="positions only"):
-        check_output(tmp_path / "dance.bvh", get_skeleton("melody"))
-    assert check_output(tmp_path / "dance.npz", get_skeleton("melody")).name == "dance.npz"
+    for name in ("dance.bvh", "dance.npz", "dance.json"):
+        assert check_output(tmp_path / name, get_skeleton("melody")).name == name
+    with pytest.raises(KeydanceError, match="must end in"):
+        check_output(tmp_path / "dance.txt", get_skeleton("melody"))
 
 
 def test_ik_reproduces_a_clip(clip):

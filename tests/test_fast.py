@@ -56,7 +56,7 @@ def test_condition_fc_is_left_to_torch_and_the_cache_follows_the_weights():
 def test_generate_takes_the_numpy_loop_at_small_batches_with_the_same_result(monkeypatch):
     from keydance.checkpoint import build_model, load_checkpoint
     from keydance.features import motion_features
-    from keydance.inference import generate, requests_from_motion
+    from keydance.synthesis.inference import generate, requests_from_motion
     from keydance.io import load_motion
     from keydance.model import rollout as fast
 

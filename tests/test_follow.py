@@ -25,7 +25,7 @@ def _transitions(path, N, count, predict=None):
 @needs_data
 @pytest.mark.parametrize("path", [MELODY / "DANCE_C_2", CYPRUS_23 / "Sophie_Sad.bvh"], ids=["melody", "cyprus"])
 def test_following_meets_the_factors_and_keeps_the_rest(path):
-    from keydance.evaluate.metrics import transition_metrics
+    from keydance.metrics import transition_metrics
     from keydance.kinematics import velocity_factors_of
     from keydance.synthesis.follow import follow_factors
 

@@ -19,7 +19,7 @@ def _write_requests(path, clip, starts, length):
 @pytest.mark.parametrize("N", [10, 50])
 def test_interpolation_through_inbetween_matches_evaluate(tmp_path, N):
     from keydance.baselines.interpolation import predict
-    from keydance.evaluate.metrics import aggregate, transition_metrics
+    from keydance.metrics import aggregate, transition_metrics
     from keydance.evaluate.protocol import evaluate_method, window_starts
     from keydance.io import load_motion
 

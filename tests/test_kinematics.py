@@ -126,7 +126,7 @@ def test_foot_skating_matches_the_old_formulas(clip, windows):
     hspeed = np.linalg.norm(np.diff(pos[:, idx][..., [0, 2]], axis=0), axis=-1)
     old = float((hspeed * c[1:]).sum() / c[1:].sum())
     assert float(kinematics.foot_skating(pos, c, skel)) == pytest.approx(old, rel=1e-12)
-    # evaluate/metrics' batched version, NaN where the labels have no contact.
+    # metrics' batched version, NaN where the labels have no contact.
     cw = kinematics.foot_contacts(windows, skel)
     cw[0] = 0.0
     hs = np.linalg.norm(np.diff(windows[:, :, idx][..., [0, 2]], axis=1), axis=-1)  # (B, N, 4)
@@ -167,7 +167,7 @@ def test_shortest_turn_and_interpolated_pose_match_the_old_formulas(clip):
 @needs_data
 def test_the_callers_use_kinematics_on_a_cyprus_clip():
     """Metrics default contacts and bone lengths are the kinematics ones (a rotation skeleton)."""
-    from keydance.evaluate.metrics import transition_metrics
+    from keydance.metrics import transition_metrics
     from keydance.io import load_motion
 
     m = load_motion(CYPRUS_23 / "Sophie_Sad.bvh")

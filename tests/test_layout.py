@@ -89,6 +89,41 @@ def test_no_import_cycle():
     assert cycles(import_graph()) == []
 
 
+#: The package from the bottom up, as the README's layout section lists it: a module may import
+#: its own layer and the ones below, never one above (imports inside functions count too).
+LAYERS = [
+    ["keydance.errors"],
+    ["keydance.rotations", "keydance.skeleton"],
+    ["keydance.motion", "keydance.kinematics"],
+    ["keydance.features", "keydance.metrics"],
+    ["keydance.io"],
+    ["keydance.data"],
+    ["keydance.model"],
+    ["keydance.losses"],
+    ["keydance.checkpoint", "keydance.curriculum", "keydance.runs", "keydance.validation"],
+    ["keydance.train"],
+    ["keydance.synthesis"],
+    ["keydance.baselines"],
+    ["keydance.evaluate"],
+    ["keydance.render"],
+    ["keydance.demo"],
+    ["keydance.cli"],
+    ["keydance", "keydance.__main__"],
+]
+
+
+def _layer(module: str) -> int:
+    found = [i for i, names in enumerate(LAYERS) for n in names
+             if module == n or (n != "keydance" and module.startswith(n + "."))]
+    assert found, f"{module} is in no layer of LAYERS"
+    return max(found)
+
+
+def test_imports_point_down_the_pipeline():
+    up = [f"{m} -> {e}" for m, edges in import_graph().items() for e in edges if _layer(e) > _layer(m)]
+    assert up == []
+
+
 def test_nothing_imports_the_cli():
     for name, edges in import_graph().items():
         if name.startswith("keydance.cli") or name == "keydance.__main__":

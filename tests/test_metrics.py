@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from keydance.errors import KeydanceError
-from keydance.evaluate.metrics import aggregate, concat, root_relative, transition_metrics
+from keydance.metrics import aggregate, concat, root_relative, transition_metrics
 from keydance.kinematics import bone_lengths
 from keydance.rotations import rotate_y
 from keydance.skeleton import get_skeleton

@@ -13,7 +13,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import CYPRUS_23, MELODY, REPO, needs_data, run_cli
+from conftest import CYPRUS_23, MELODY, REPO, needs_data, run_cli, torch_threads
 
 from keydance.errors import KeydanceError
 from keydance.synthesis import controls
@@ -53,12 +53,8 @@ def melody_keys(trained_melody):
 
 @pytest.fixture(autouse=True, scope="module")
 def one_thread():
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    with torch_threads(1):
+        yield
 
 
 def _quiet(fn, *args, **kw):

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from keydance.errors import KeydanceError
-from keydance.inference import model_predict_fn
+from keydance.synthesis.inference import model_predict_fn
 from keydance.model.config import TrainConfig, _apply, read_overrides
 from keydance.model.config import preset as _main_preset
 from keydance.model.layers import POSE_STATS, CanonicalNet, mlp, scheduled_sampling

@@ -114,7 +114,7 @@ def register(sub) -> None:
     s.add_argument("--variants", type=int, default=1, metavar="K",
                    help="K candidates (perturbed controls); candidate k>0 is written to OUT-vK")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--out", required=True, metavar="OUT", help="OUT.bvh (rotation skeletons), OUT.npz or OUT.json")
+    s.add_argument("--out", required=True, metavar="OUT", help="OUT.bvh, OUT.npz or OUT.json")
     s.add_argument("--gif", metavar="FILE")
     s.add_argument("--mp4", metavar="FILE")
     s.add_argument("--html", metavar="FILE", help="a self-contained viewer page")

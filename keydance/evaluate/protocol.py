@@ -3,7 +3,7 @@
 For every clip and every transition length N in ``LENGTHS``, keyframe k1 runs over 0, ``STRIDE``,
 2 ``STRIDE``, ... while ``k1 + N + 1 < T`` (T = the clip's frames), and k2 = k1 + N. A method is
 given the clip (its keyframe poses and, as controls, its own root trajectory and velocity
-factors) and returns the global positions of frames k1..k2; ``keydance.evaluate.metrics`` scores
+factors) and returns the global positions of frames k1..k2; ``keydance.metrics`` scores
 them. The transitions of one length are pooled over all clips, then LRP is their mean and AVF /
 ART the shares under ``DELTA_V`` cm/frame / ``DELTA_R`` cm; the "avg" column is the plain mean
 over the lengths (as in the paper's tables). Why these choices: docs/evaluation.md.
@@ -28,7 +28,7 @@ import numpy as np
 
 from keydance.errors import KeydanceError
 from keydance.evaluate import DEFAULT_METHODS, FOLLOW_CHOICES, LENGTHS, METHODS, STRIDE
-from keydance.evaluate.metrics import DELTA_R, DELTA_V, aggregate, concat, transition_metrics
+from keydance.metrics import DELTA_R, DELTA_V, aggregate, concat, transition_metrics
 from keydance.evaluate.report import format_markdown, save_report
 from keydance.kinematics import foot_contacts, median_bone_lengths
 from keydance.motion import Motion
@@ -68,7 +68,7 @@ def evaluate_method(predict_fn: PredictFn, clips: Sequence[Motion], lengths: Seq
     """Score one method on clips at each transition length.
 
     Returns ``{"lengths": {N: metrics}, "average": metrics}`` where metrics is
-    ``keydance.evaluate.metrics.aggregate``'s dict (LRP, AVF, ART, mpjpe, foot_skate, foot_skate_gt,
+    ``keydance.metrics.aggregate``'s dict (LRP, AVF, ART, mpjpe, foot_skate, foot_skate_gt,
     bone_error, key_error, g_v, g_r, count); "average" is the mean over lengths (count summed).
     With ``keep_transitions`` also ``"transitions": {N: {"clip": (n,), "k1": (n,), metric: (n,)}}``.
     """
@@ -151,7 +151,7 @@ def predict_fn_for(method: str, checkpoint: str | os.PathLike | None = None, fol
         from keydance.baselines.rmi import predict_fn_from_checkpoint
 
         return predict_fn_from_checkpoint(ck)
-    from keydance.inference import model_predict_fn
+    from keydance.synthesis.inference import model_predict_fn
 
     net, _, skel = build_model(ck)
     return model_predict_fn(net, skel, follow=follow), skel
@@ -175,7 +175,7 @@ def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, test
     skeleton = test_stems = None
     for path in checkpoints:
         from keydance.checkpoint import build_model, load_checkpoint
-        from keydance.inference import model_predict_fn
+        from keydance.synthesis.inference import model_predict_fn
 
         ck = load_checkpoint(path)
         label = _checkpoint_label(path)

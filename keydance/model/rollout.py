@@ -136,7 +136,7 @@ def supported(net) -> bool:
     return isinstance(getattr(net, "trajectory_controller", None), TransformerController) and hasattr(net, "prepare")
 
 
-#: Up to this batch size ``keydance.inference.generate`` uses the numpy loop on CPU (where it
+#: Up to this batch size ``keydance.synthesis.inference.generate`` uses the numpy loop on CPU (where it
 #: is faster than torch: docs/model.md).
 MAX_BATCH = 16
 

@@ -1,9 +1,10 @@
 """Export of a synthesis: generated positions turned into the motion the files hold (rotations by
-inverse kinematics where the skeleton has them), the output checks, and the writers
-(.bvh, .npz, .json)."""
+inverse kinematics where the skeleton has them; for a points skeleton's .bvh, on the rig of
+``keydance.synthesis.rig``), the output checks, and the writers (.bvh, .npz, .json)."""
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,6 +16,9 @@ from keydance.motion import Motion, forward_kinematics
 from keydance.skeleton import PART_NAMES, Skeleton
 from keydance.synthesis import controls
 from keydance.synthesis.ik import RotationRig, slerp_rotations
+from keydance.synthesis.rig import PointsRig
+
+log = logging.getLogger(__name__)
 
 OUTPUT_SUFFIXES = (".bvh", ".npz", ".json")
 
@@ -54,14 +58,11 @@ def export_motion(positions: np.ndarray, skel: Skeleton, rig: RotationRig | None
 
 
 def check_output(path: str | os.PathLike, skeleton: Skeleton, inputs: Sequence = ()) -> Path:
-    """Refuse an output the skeleton cannot fill (BVH of a points skeleton) before generating."""
+    """Refuse an output path before generating: an unknown suffix, an input file, a missing folder."""
     path = check_output_path(path, list(inputs))
     suffix = path.suffix.lower()
     if suffix not in OUTPUT_SUFFIXES:
         raise KeydanceError("output must end in .bvh, .npz or .json", path)
-    if suffix == ".bvh" and skeleton.kind != "rotations":
-        raise KeydanceError(f"skeleton {skeleton.name!r} has positions only, no joint rotations, so it cannot be "
-                            f"written as BVH; write .npz or .json instead", path)
     if not path.parent.exists():
         raise KeydanceError("output folder does not exist", path.parent)
     return path
@@ -80,7 +81,7 @@ def save_candidate(result, cand, path: str | os.PathLike, inputs: Sequence = ())
     if suffix == ".bvh":
         from keydance.io import bvh
 
-        bvh.save(cand.motion, path)
+        bvh.save(bvh_motion(result, cand), path)
     elif suffix == ".npz":
         from keydance.io import npz
 
@@ -95,6 +96,20 @@ def save_candidate(result, cand, path: str | os.PathLike, inputs: Sequence = ())
         with atomic_write(path, "w") as fh:
             json.dump(doc, fh)
     return path
+
+
+def bvh_motion(result, cand) -> Motion:
+    """The rotation Motion a .bvh of candidate ``cand`` holds: its own on a rotation skeleton; on a
+    points skeleton its positions solved on ``PointsRig.from_keyframes`` (the BVH's joints then
+    differ from the positions by the bone-length noise, see docs/point-bvh.md)."""
+    if cand.motion.has_rotations:
+        return cand.motion
+    skel = result.skeleton
+    m = PointsRig.from_keyframes(result.keyframes, skel, result.fps).solve(cand.positions)
+    err = np.linalg.norm(m.select(skel.joints) - cand.positions, axis=-1)
+    log.info("BVH rig of points skeleton %r: joints %.2f cm (mean) from the generated positions, keyframes %.2f cm",
+             skel.name, err.mean(), err[result.key_frames].mean())
+    return m
 
 
 def variant_path(path: str | os.PathLike, k: int) -> Path:

@@ -12,6 +12,10 @@ solved position towards the generated child positions:
   fixes the twist by itself;
 - no child (hands, head, toes): the reference's local rotation.
 
+A branch joint (``branches``; points rigs, ``keydance.synthesis.rig``) is a zero-length joint that
+carries one bone of its parent so that each of the parent's bones can swing on its own: the parent
+fits the bones through its branches as its own, and a branch's twist is its parent's.
+
 Aiming from the solved parent (not the generated one) keeps each joint's error to its own
 bone's length mismatch instead of summing errors down the chain. At a keyframe the reference is
 the keyframe's own rotation and its positions agree, so the keyframe comes back exactly.
@@ -90,12 +94,14 @@ def slerp_rotations(R0: np.ndarray, R1: np.ndarray, a: np.ndarray) -> np.ndarray
 
 
 def solve_rotations(positions: np.ndarray, parents: np.ndarray, offsets: np.ndarray,
-                    reference: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    reference: np.ndarray | None = None,
+                    branches: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Joint rotations that put a skeleton of fixed ``offsets`` onto ``positions``.
 
     positions: (T, J, 3) global cm; parents: (J,), parents before children; offsets: (J, 3) cm,
     each joint's offset in its parent's frame (the root's is ignored); reference: (T, J, 3, 3)
-    global rotations that give the twist (default: identity, the rest pose).
+    global rotations that give the twist (default: identity, the rest pose); branches: (J,) bool,
+    the zero-length branch joints (default none).
     Returns local rotations (T, J, 4) xyzw, the root translation (T, 3) cm, and the solved global
     positions (T, J, 3) cm.
     """
@@ -104,6 +110,7 @@ def solve_rotations(positions: np.ndarray, parents: np.ndarray, offsets: np.ndar
     parents = np.asarray(parents, int)
     if reference is None:
         reference = np.broadcast_to(np.eye(3), (T, J, 3, 3))
+    branch = np.zeros(J, bool) if branches is None else np.asarray(branches, bool)
     children: dict[int, list[int]] = {j: [] for j in range(J)}
     for j, p in enumerate(parents):
         if p >= 0:
@@ -118,7 +125,9 @@ def solve_rotations(positions: np.ndarray, parents: np.ndarray, offsets: np.ndar
             solved[:, j] = positions[:, j]
         else:
             solved[:, j] = solved[:, p] + np.einsum("tij,j->ti", G[:, p], offsets[j])
-        kids = [c for c in children[j] if np.linalg.norm(offsets[c]) > 1e-6]
+        kids = [g for c in children[j] for g in (children[c] if branch[c] else [c])
+                if np.linalg.norm(offsets[g]) > 1e-6]
+        ref = G[:, p] if branch[j] else reference[:, j]
         if not kids:
             if p < 0:
                 G[:, j] = reference[:, j]
@@ -126,9 +135,9 @@ def solve_rotations(positions: np.ndarray, parents: np.ndarray, offsets: np.ndar
                 G[:, j] = G[:, p] @ np.swapaxes(reference[:, p], -1, -2) @ reference[:, j]
         elif len(kids) == 1:
             c = kids[0]
-            u = np.einsum("tij,j->ti", reference[:, j], offsets[c])
+            u = np.einsum("tij,j->ti", ref, offsets[c])
             d = positions[:, c] - solved[:, j]
-            G[:, j] = minimal_rotation(u, d) @ reference[:, j]
+            G[:, j] = minimal_rotation(u, d) @ ref
         else:
             local = np.stack([offsets[c] / np.linalg.norm(offsets[c]) for c in kids])  # (C, 3)
             world, _ = _unit(positions[:, kids] - solved[:, j, None])  # (T, C, 3)
@@ -160,10 +169,11 @@ class RotationRig:
 
     Built from a reference clip (``from_motion``: its offsets, channel orders and end sites; the
     keyframes' bone lengths) or, with no clip, from one pose (``from_pose``: the pose itself is
-    the rest pose, every rotation identity there). ``order`` maps rig joints to skeleton joints.
+    the rest pose, every rotation identity there). ``order`` maps rig joints to skeleton joints (a
+    branch joint, see ``solve_rotations``, to its parent's).
     """
 
-    def __init__(self, joints, parents, offsets, order, fps, channel_orders=None, end_sites=None):
+    def __init__(self, joints, parents, offsets, order, fps, channel_orders=None, end_sites=None, branches=None):
         self.joints = list(joints)
         self.parents = np.asarray(parents, int)
         self.offsets = np.asarray(offsets, float)
@@ -171,6 +181,7 @@ class RotationRig:
         self.fps = float(fps)
         self.channel_orders = channel_orders
         self.end_sites = dict(end_sites or {})
+        self.branches = None if branches is None else np.asarray(branches, bool)  # (J,) see solve_rotations
 
     @classmethod
     def from_motion(cls, motion: Motion, skeleton: Skeleton) -> RotationRig:
@@ -203,7 +214,7 @@ class RotationRig:
         reference: (T, J, 3, 3) global rotations in rig order (the twist), default the rest pose.
         """
         pos = np.asarray(positions, float)[:, self.order]
-        quats, root, _ = solve_rotations(pos, self.parents, self.offsets, reference)
+        quats, root, _ = solve_rotations(pos, self.parents, self.offsets, reference, self.branches)
         T, J = pos.shape[:2]
         translations = np.broadcast_to(self.offsets, (T, J, 3)).copy()
         r = int(np.nonzero(self.parents < 0)[0][0])

@@ -2,7 +2,7 @@
 skeleton has them).
 
 ``synthesize(checkpoint, keyframes, lengths, ...)`` generates through any number of keyframes
-in one call: segment i is one ``keydance.inference.Request`` from keyframe i to keyframe i+1, all
+in one call: segment i is one ``keydance.synthesis.inference.Request`` from keyframe i to keyframe i+1, all
 segments (of every candidate) go through ``generate`` together, batched by length, and the
 segments are chained on one timeline (frame 0 = the first keyframe, keyframe i at
 ``sum(lengths[:i])``). Each keyframe's pose appears exactly at its frame. Keyframes are read by
@@ -106,8 +106,9 @@ class Synthesis:
         return len(self.positions)
 
     def save(self, path: str | os.PathLike, variant: int = 0, inputs: Sequence = ()) -> Path:
-        """Write one candidate: .bvh (rotation skeletons), .npz (the ``convert`` layout plus
-        key_frames, trajectory, target_factors, generated_factors) or .json (positions)."""
+        """Write one candidate: .bvh (a points skeleton's on the rig of ``keydance.synthesis.rig``),
+        .npz (the ``convert`` layout plus key_frames, trajectory, target_factors, generated_factors)
+        or .json (positions)."""
         return save_candidate(self, self.candidates[variant], path, inputs)
 
 
@@ -211,7 +212,7 @@ def _generate(net, skel: Skeleton, keys: list[Keyframe], key_frames: np.ndarray,
     """Every segment of every candidate in one ``generate`` call; (T, J, 3) per candidate."""
     import torch
 
-    from keydance.inference import Request, generate
+    from keydance.synthesis.inference import Request, generate
 
     reqs = []
     for traj, fac in plans:
