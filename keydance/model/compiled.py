@@ -18,6 +18,9 @@ PER_FRAME = ("state_encoder", "velocity_encoder", "lstm1", "lstm2", "root_decode
 
 def compile_per_frame(net: nn.Module) -> nn.Module:
     """Compile ``net``'s per-frame modules in place (KeydanceNet); returns ``net``."""
+    # Modules of one class share their forward's code, and dynamo keeps one cache per code
+    # object: with its default of 8 entries the later modules would silently stay eager.
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     for name in PER_FRAME:
         module = getattr(net, name, None)
         if module is not None:
