@@ -26,6 +26,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 PART_NAMES = ("trunk", "left_arm", "right_arm", "left_leg", "right_leg")
+NUM_PARTS = len(PART_NAMES)
 FACING_KEYS = ("left_hip", "right_hip", "left_shoulder", "right_shoulder")
 
 

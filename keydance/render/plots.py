@@ -13,7 +13,7 @@ import numpy as np
 from keydance.errors import KeydanceError, atomic_write, check_output_path
 from keydance.render.style import KEY_COLOUR, TARGET_COLOUR
 from keydance.render.style import pyplot as _pyplot
-from keydance.skeleton import PART_NAMES
+from keydance.skeleton import NUM_PARTS, PART_NAMES
 
 
 def plot_trajectory(path: str | os.PathLike, target: np.ndarray, generated: np.ndarray | Sequence[np.ndarray],
@@ -56,7 +56,7 @@ def plot_velocity_factors(path: str | os.PathLike, target: np.ndarray, generated
     target = np.asarray(target, float)
     generated = np.asarray(generated, float)
     t = np.arange(len(target))
-    fig, axes = plt.subplots(5, 1, figsize=(8, 9), dpi=100, sharex=True)
+    fig, axes = plt.subplots(NUM_PARTS, 1, figsize=(8, 9), dpi=100, sharex=True)
     for i, (ax, part) in enumerate(zip(axes, PART_NAMES)):
         ax.plot(t[1:], target[1:, i], "--", color=TARGET_COLOUR, lw=1.5, label="target")
         ax.plot(t[1:], generated[1:, i], color="#d08c00", lw=1.5, label="generated")

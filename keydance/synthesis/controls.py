@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from keydance.errors import KeydanceError
-from keydance.skeleton import PART_NAMES
+from keydance.skeleton import NUM_PARTS, PART_NAMES
 from keydance.synthesis import paths
 
 MIN_LENGTH = 5
@@ -177,7 +177,7 @@ def read_velocity_curve(path: str | os.PathLike, T: int, default: np.ndarray) ->
     path = Path(path)
     header, rows = _read_rows(path, "velocity curve")
     if header is None:
-        values = _on_frames(path, rows, 5, T, 1, "the velocity curve")
+        values = _on_frames(path, rows, NUM_PARTS, T, 1, "the velocity curve")
         parts = list(PART_NAMES)
     else:
         if header[0] != "frame":
@@ -295,7 +295,7 @@ def scale_factors(base: np.ndarray, velocity_scale: float = 1.0,
     """(T, 5) factors times a global and per-part multipliers."""
     if not np.isfinite(velocity_scale) or velocity_scale < 0:
         raise KeydanceError(f"velocity scale must be a non-negative number, got {velocity_scale}")
-    scale = np.full(5, float(velocity_scale))
+    scale = np.full(NUM_PARTS, float(velocity_scale))
     for name, s in check_parts(part_scale, "part scale").items():
         scale[PART_NAMES.index(name)] *= s
     return base * scale

@@ -17,7 +17,7 @@ from keydance.features import compute_features
 from keydance.kinematics import interpolate_pose
 from keydance.model import rollout
 from keydance.rotations import rotate_y
-from keydance.skeleton import Skeleton
+from keydance.skeleton import NUM_PARTS, Skeleton
 from keydance.synthesis.follow import follow_factors
 
 
@@ -49,7 +49,7 @@ def request_arrays(reqs: list[Request], skeleton: Skeleton) -> dict[str, np.ndar
     J = skeleton.num_joints
     r = skeleton.root_index
     out = {"local": np.zeros((B, N + 1, J - 1, 3)), "root": np.zeros((B, N + 1, 3)), "facing": np.zeros((B, N + 1)),
-           "contacts": np.zeros((B, N + 1, 4)), "vel": np.zeros((B, N + 1, J, 3)), "vfac": np.zeros((B, N + 1, 5))}
+           "contacts": np.zeros((B, N + 1, 4)), "vel": np.zeros((B, N + 1, J, 3)), "vfac": np.zeros((B, N + 1, NUM_PARTS))}
     for b, q in enumerate(reqs):
         prev = q.key1 if q.before is None else q.before
         f = compute_features(np.stack([prev, q.key1, q.key2]), skeleton)

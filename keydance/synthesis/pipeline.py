@@ -29,7 +29,7 @@ from keydance.errors import KeydanceError
 from keydance.features import facing_angle
 from keydance.kinematics import foot_contacts, foot_skating, velocities, velocity_factors
 from keydance.motion import Motion
-from keydance.skeleton import PART_NAMES, Skeleton
+from keydance.skeleton import NUM_PARTS, PART_NAMES, Skeleton
 from keydance.synthesis import controls, ik
 from keydance.synthesis.export import export_motion, rig_from_keyframes, save_candidate
 from keydance.synthesis.keyframes import Keyframe, clip_controls, normalise_keyframes
@@ -198,8 +198,8 @@ def _target_factors(clip_factors: np.ndarray | None, stats: Mapping, T: int,
     if clip_factors is not None:
         base = clip_factors
     else:
-        median = np.asarray(stats.get("velocity_factor_median", np.ones(5)), float)
-        base = np.broadcast_to(median, (T, 5)).copy()
+        median = np.asarray(stats.get("velocity_factor_median", np.ones(NUM_PARTS)), float)
+        base = np.broadcast_to(median, (T, NUM_PARTS)).copy()
     for name, v in controls.check_parts(part_factors, "part factors").items():
         base[:, PART_NAMES.index(name)] = v
     if velocity_curve is not None:
