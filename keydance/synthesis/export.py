@@ -100,8 +100,9 @@ def save_candidate(result, cand, path: str | os.PathLike, inputs: Sequence = ())
 
 def bvh_motion(result, cand) -> Motion:
     """The rotation Motion a .bvh of candidate ``cand`` holds: its own on a rotation skeleton; on a
-    points skeleton its positions solved on ``PointsRig.from_keyframes`` (the BVH's joints then
-    differ from the positions by the bone-length noise, see docs/point-bvh.md)."""
+    points skeleton its positions solved on ``PointsRig.from_keyframes`` (the first keyframe's
+    pose and its clip's median bones; the BVH's joints then differ from the positions by about
+    the positions' bone-length differences from those, see docs/point-bvh.md)."""
     if cand.motion.has_rotations:
         return cand.motion
     skel = result.skeleton

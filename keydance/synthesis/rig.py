@@ -9,10 +9,11 @@ rotations that reproduces marker positions, for ``.bvh`` output (docs/point-bvh.
   reach their points. BVH output therefore has more joints than the skeleton; every skeleton
   joint keeps its name.
 - Bone lengths: each bone's median over a clip (``kinematics.median_bone_lengths``; marker bones
-  change length from frame to frame, a rig's cannot).
-- Rest pose (the OFFSETs): a reference pose's bone directions (the first keyframe's) scaled to
-  those lengths; the root's OFFSET is zero (its position channels place it). Every rotation is
-  the identity in that pose.
+  change length from frame to frame, a rig's cannot). For a synthesis, the clip of the first
+  keyframe: the dancer's body, as a rotation skeleton's output gets the keyframes' bones.
+- Rest pose (the OFFSETs): a reference pose's bone directions (the first keyframe's, or the clip's
+  first frame) scaled to those lengths; the root's OFFSET is zero (its position channels place
+  it). Every rotation is the identity in that pose.
 - Rotations: ``ik.solve_rotations`` with the twist reference of ``PointsRig.torso_rotations``.
 - End Sites: a leaf (hands, HeadBack, heels, toes) continues its own bone by
   ``END_SITE_FRACTION`` of its length.
@@ -40,15 +41,17 @@ class PointsRig(RotationRig):
     """A ``RotationRig`` made from joint positions alone (see the module docstring)."""
 
     @classmethod
-    def from_clip(cls, skeleton: Skeleton, rest_pose: np.ndarray, clip: np.ndarray, fps: float) -> PointsRig:
-        """rest_pose: (J, 3) global cm in skeleton order, whose bone directions are the rest pose;
-        clip: (T, J, 3) global cm, whose median bone lengths are the rig's."""
-        rest_pose = np.asarray(rest_pose, float)
+    def from_clip(cls, skeleton: Skeleton, clip: np.ndarray, fps: float,
+                  rest_pose: np.ndarray | None = None) -> PointsRig:
+        """clip: (T, J, 3) global cm in skeleton order, whose median bone lengths are the rig's;
+        rest_pose: (J, 3) global cm whose bone directions are the rest pose (default clip[0])."""
+        clip = np.asarray(clip, float)
+        rest_pose = clip[0] if rest_pose is None else np.asarray(rest_pose, float)
         par = skeleton.parents
         roots = [j for j, p in enumerate(par) if p < 0]
         if len(roots) != 1:
             raise KeydanceError(f"skeleton {skeleton.name!r} has {len(roots)} root joints; a BVH needs one")
-        lengths = dict(zip(skeleton.bones[:, 0].tolist(), median_bone_lengths(np.asarray(clip, float), skeleton)))
+        lengths = dict(zip(skeleton.bones[:, 0].tolist(), median_bone_lengths(clip, skeleton)))
         children = {j: [c for c, q in enumerate(par) if q == j] for j in range(skeleton.num_joints)}
         joints, parents, offsets, order, branches, end_sites = [], [], [], [], [], {}
 
@@ -80,10 +83,10 @@ class PointsRig(RotationRig):
         """The rig of a synthesis: the first keyframe's bone directions at the median bone lengths
         of its clip (of the keyframe poses themselves when it comes from none).
 
-        keys: the ``keyframes.Keyframe``s (each a ``pose`` (J, 3) cm, and the ``motion`` it came from)."""
+        keys: the ``keyframes.Keyframe``s (each a ``pose`` (J, 3) cm and the ``motion`` it came from)."""
         k0 = keys[0]
         clip = k0.motion.select(skeleton.joints) if k0.motion is not None else np.stack([k.pose for k in keys])
-        return cls.from_clip(skeleton, k0.pose, clip, fps)
+        return cls.from_clip(skeleton, clip, fps, rest_pose=k0.pose)
 
     def bones_of(self, j: int) -> list[int]:
         """Rig joints at the far end of joint j's bones, through its branch joints."""
@@ -124,6 +127,6 @@ def _rest_bone(skeleton: Skeleton, rest_pose: np.ndarray, lengths: dict[int, flo
     d = rest_pose[j] - rest_pose[p]
     n = float(np.linalg.norm(d))
     if n < 1e-6:
-        raise KeydanceError(f"the rest pose (the first keyframe) has {skeleton.joints[j]} on "
+        raise KeydanceError(f"the rest pose (the first keyframe or frame) has {skeleton.joints[j]} on "
                             f"{skeleton.joints[p]}: no bone direction for the BVH rig")
     return d / n * lengths[j]
