@@ -52,7 +52,7 @@ def run_demo(checkpoint: str | os.PathLike | None = None, out: str | os.PathLike
     out.mkdir(parents=True, exist_ok=True)
     result = synthesize(ck, [(clip, 0), (clip, n), (clip, 2 * n)], [n, n])
     # A points skeleton's BVH has fixed bone lengths (keydance.synthesis.rig): the npz keeps the exact positions.
-    exts = [".bvh"] if skel.kind == "rotations" else [".npz", ".bvh"]
+    exts = [".bvh"] if skel.representation == "rotations" else [".npz", ".bvh"]
     written = [result.save(out / f"demo{ext}") for ext in exts]
     written += write_previews(result, gif=out / "demo.gif" if gif else None, html=out / "demo.html", plots=out)
     (out / "summary.txt").write_text(

@@ -35,7 +35,7 @@ class Skeleton:
     """A dataset's skeleton. Index lists are derived from names, in ``joints`` order."""
 
     name: str
-    kind: str  # "rotations" (BVH-like hierarchy) or "points" (positions only)
+    representation: str  # "rotations" (BVH-like hierarchy) or "points" (positions only)
     joints: tuple[str, ...]
     parents: tuple[int, ...]  # -1 for the root of the tree
     root: str  # the features' root joint (p^r)
@@ -157,12 +157,13 @@ def _parse(data: dict, where: str) -> Skeleton:
     root = data.get("root", names[parents.index(-1)])
     if root not in names:
         raise KeydanceError(f"root {root!r} is not a joint", where)
-    kind = data.get("kind", "rotations")
-    if kind not in ("rotations", "points"):
-        raise KeydanceError("kind must be 'rotations' or 'points'", where)
+    # "kind" is what skeleton files and checkpoints before the representation key said.
+    representation = data.get("representation", data.get("kind", "rotations"))
+    if representation not in ("rotations", "points"):
+        raise KeydanceError("representation must be 'rotations' or 'points'", where)
     return Skeleton(
         name=str(need("name")),
-        kind=kind,
+        representation=representation,
         joints=tuple(names),
         parents=tuple(parents),
         root=root,
@@ -223,13 +224,13 @@ def get_skeleton(name_or_path: str | os.PathLike) -> Skeleton:
     return skel
 
 
-def recognise(joint_names: list[str] | tuple[str, ...], kind: str | None = None) -> Skeleton | None:
+def recognise(joint_names: list[str] | tuple[str, ...], representation: str | None = None) -> Skeleton | None:
     """The skeleton whose joints all appear in ``joint_names`` (the closest such), or None."""
     names = set(joint_names)
     best, best_extra = None, None
     for skel_name in available_skeletons():
         skel = get_skeleton(skel_name)
-        if kind is not None and skel.kind != kind:
+        if representation is not None and skel.representation != representation:
             continue
         if set(skel.joints) <= names:
             extra = len(names) - len(skel.joints)

@@ -50,7 +50,7 @@ def load_motion(path: str | os.PathLike, skeleton: str | Skeleton | None = None,
     else:
         from keydance.io import melody
 
-        if skel is not None and skel.kind != "points":
+        if skel is not None and skel.representation != "points":
             raise KeydanceError(f"skeleton {skel.name!r} is not a points skeleton", path)
         motion = melody.load(path, skel)
     if drop_joints:

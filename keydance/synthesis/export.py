@@ -30,7 +30,7 @@ def rig_from_keyframes(keys: Sequence, skel: Skeleton, key_frames: np.ndarray,
 
     keys: the ``keyframes.Keyframe``s; the rig takes the first keyframe's clip (its offsets, so its
     bone lengths), or the first keyframe's pose as the rest pose when a keyframe has no rotations."""
-    if skel.kind != "rotations":
+    if skel.representation != "rotations":
         return None, None
     if all(k.motion is not None and k.motion.has_rotations for k in keys):
         rig = RotationRig.from_motion(keys[0].motion, skel)
