@@ -206,6 +206,9 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
         cfg = family.config_from_dict(ck["config"])
     set_seed(cfg.train.seed)
     td = load_training_data(cfg.train, data, run, skeleton, dist)
+    if ck is not None and ck.get("split") and ck["split"] != {c["name"]: c["split"] for c in td.index["clips"]}:
+        raise KeydanceError("--resume: the data's train/validation/test split is not the run's (prepare it "
+                            "with the run's --test-fraction, --val-fraction and --seed)", run)
     net, model = build_network(family, cfg, td, ck, dist)
     opt = family.optimizer(net.parameters(), cfg)
     loop = TrainingLoop(family, cfg, dist, run, td, net, model, opt, restore(ck, opt, run / "checkpoint-last.pt"),

@@ -210,3 +210,14 @@ def test_compiled_step_gives_the_eager_loss():
         out.append((float(loss.detach()), net.state_encoder[0].weight.grad.clone()))
     assert out[1][0] == pytest.approx(out[0][0], rel=1e-5)
     assert torch.allclose(out[0][1], out[1][1], rtol=1e-4, atol=1e-6)
+
+
+@needs_data
+def test_resume_refuses_data_with_another_split(cache5, tmp_path, tiny_config_path):
+    base = ("train", "--preset", "cpu", "--config", tiny_config_path, "--quiet", "--threads", "1")
+    assert run_cli(*base, "--data", cache5, "--out", tmp_path / "run", "--max-steps", "1").returncode == 0
+    other = tmp_path / "other-cache"
+    r = run_cli("prepare", *[MELODY / c for c in CLIPS], "-o", other, "--quiet", "--test-fraction", "0.4")
+    assert r.returncode == 0, r.stderr
+    r = run_cli(*base, "--data", other, "--out", tmp_path / "run", "--resume", "--max-steps", "2")
+    assert r.returncode == 2 and "split" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
