@@ -29,3 +29,33 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) keydance-demo .pytest_cache
+
+# The Blender add-on (blender/keydance_blender, an extension): a zip to install from disk, and its
+# tests in a venv with Blender as a module (bpy 5.0.1 needs Python 3.11).
+PY_BLENDER ?= python3.11
+BLENDER_VENV := .venv-blender
+BLENDER_STAMP := $(BLENDER_VENV)/.installed
+ADDON_FILES := $(wildcard blender/keydance_blender/*.py blender/keydance_blender/*.toml)
+
+.PHONY: blender-addon test-blender
+
+blender-addon: dist/keydance_blender.zip
+
+dist/keydance_blender.zip: $(ADDON_FILES)
+	mkdir -p dist
+	rm -f $@
+	# Blender's own builder where it is installed; else a plain zip, manifest at the top level.
+	if command -v blender >/dev/null 2>&1; then \
+		blender --background --factory-startup --command extension build \
+			--source-dir blender/keydance_blender --output-filepath $@; \
+	else \
+		cd blender/keydance_blender && $(PY) -m zipfile -c ../../$@ $(notdir $(ADDON_FILES)); \
+	fi
+
+$(BLENDER_STAMP):
+	$(PY_BLENDER) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/pip install -q bpy==5.0.1 numpy pytest
+	touch $@
+
+test-blender: $(BLENDER_STAMP) $(STAMP)
+	$(BLENDER_VENV)/bin/python -m pytest tests/blender -o addopts= -q

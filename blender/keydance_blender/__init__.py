@@ -1,0 +1,117 @@
+"""keydance for Blender: fill the frames between an armature's keyed poses.
+
+The add-on calls the `keydance` command line (a separate install, with torch) over BVH files, so
+Blender's own Python needs nothing beyond what Blender ships. See blender/README.md.
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+
+from . import fill as _fill
+
+ADDON_ID = __package__
+
+
+class KEYDANCE_AP_preferences(bpy.types.AddonPreferences):
+    bl_idname = ADDON_ID
+
+    executable: StringProperty(
+        name="keydance executable",
+        description="Path of the keydance command (empty: the one found on PATH)",
+        subtype='FILE_PATH',
+        default=shutil.which("keydance") or "",
+    )
+
+    def draw(self, context):
+        self.layout.prop(self, "executable")
+
+
+class KeydanceSettings(bpy.types.PropertyGroup):
+    checkpoint: StringProperty(name="Checkpoint", description="keydance checkpoint (.pt)", subtype='FILE_PATH')
+    trajectory: EnumProperty(
+        name="Trajectory",
+        description="Root path between the keys (keydance --trajectory)",
+        items=[
+            ('clip', "Armature's root keys", "The root's own path as Blender interpolates its keys"),
+            ('spline', "Spline", "A smooth path through the keyed roots"),
+            ('line', "Line", "Straight lines between the keyed roots"),
+        ],
+        default='clip',
+    )
+    velocity_scale: FloatProperty(name="Velocity scale", description="keydance --velocity-scale",
+                                  default=1.0, min=0.05, soft_max=3.0)
+    foot_lock: BoolProperty(name="Foot lock", description="Pin planted feet (keydance --foot-lock)",
+                            default=False)
+    variants: IntProperty(name="Variants", description="Candidates to generate, each its own action "
+                          "'<action>.keydance.vK' (keydance --variants)", default=1, min=1, max=8)
+    scale_to_cm: FloatProperty(name="Units to cm", description="Centimetres per Blender unit "
+                               "(1 for a BVH imported at scale 1, 100 for metres)", default=1.0, min=1e-4)
+
+
+def preferences(context):
+    return context.preferences.addons[ADDON_ID].preferences
+
+
+class KEYDANCE_OT_fill(bpy.types.Operator):
+    """Generate the frames between the active armature's keyed frames with keydance"""
+
+    bl_idname = "keydance.fill_between_keys"
+    bl_label = "Fill between keys"
+    bl_options = {'REGISTER', 'UNDO'}  # noqa: RUF012 - Blender reads a plain class attribute
+
+    def execute(self, context):
+        s = context.scene.keydance
+        req = _fill.Request(executable=preferences(context).executable, checkpoint=s.checkpoint,
+                            trajectory=s.trajectory, velocity_scale=s.velocity_scale,
+                            foot_lock=s.foot_lock, variants=s.variants, scale_to_cm=s.scale_to_cm)
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        try:
+            written = _fill.fill(context, context.active_object, req, progress=wm.progress_update)
+        except _fill.FillError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        finally:
+            wm.progress_end()
+        self.report({'INFO'}, f"keydance filled {', '.join(written)}")
+        return {'FINISHED'}
+
+
+class KEYDANCE_PT_panel(bpy.types.Panel):
+    bl_label = "keydance"
+    bl_idname = "KEYDANCE_PT_panel"
+    bl_space_type = 'VIEW_3D'
+    bl_region_type = 'UI'
+    bl_category = "keydance"
+
+    def draw(self, context):
+        layout = self.layout
+        obj = context.active_object
+        if obj is None or obj.type != 'ARMATURE':
+            layout.label(text="Select an armature", icon='INFO')
+        else:
+            frames = _fill.keyed_frames(obj, context.scene)
+            layout.label(text=f"{obj.name}: {len(frames)} keyed frames", icon='ARMATURE_DATA')
+        s = context.scene.keydance
+        for name in ("checkpoint", "trajectory", "velocity_scale", "foot_lock", "variants", "scale_to_cm"):
+            layout.prop(s, name)
+        layout.operator(KEYDANCE_OT_fill.bl_idname, icon='ANIM')
+
+
+CLASSES = (KEYDANCE_AP_preferences, KeydanceSettings, KEYDANCE_OT_fill, KEYDANCE_PT_panel)
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.keydance = PointerProperty(type=KeydanceSettings)
+
+
+def unregister():
+    del bpy.types.Scene.keydance
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

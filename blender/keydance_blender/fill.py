@@ -1,0 +1,302 @@
+"""Fill the frames between an armature's keyed poses with `keydance synthesize`.
+
+Everything here runs inside Blender and needs only what Blender ships: the armature goes out
+through Blender's BVH exporter, keydance runs as a subprocess, and the result comes back through
+Blender's BVH importer. Poses are copied in armature space, so the user's rig keeps its own bone
+rolls and rotation modes.
+
+Axes: Blender's BVH exporter writes armature space as it is (Z up), and has no axis options; keydance
+reads BVH as Y up (the importer's default: forward -Z, up Y). The armature is therefore exported
+from a temporary copy whose rest pose is turned by the inverse of the importer's axis conversion,
+so the file is Y up; the result is imported with the default axes, which turns it back.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+
+import bpy
+from bpy_extras.io_utils import axis_conversion
+
+MIN_LENGTH, MAX_LENGTH = 5, 400  # keydance's limits per segment
+TRANSFORM_PATHS = ("location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle")
+
+
+class FillError(Exception):
+    """A problem to show the user in one line; nothing was changed."""
+
+
+@dataclass
+class Request:
+    """What the panel asks for."""
+
+    executable: str
+    checkpoint: str
+    trajectory: str = "clip"
+    velocity_scale: float = 1.0
+    foot_lock: bool = False
+    variants: int = 1
+    scale_to_cm: float = 1.0  # Blender units times this = cm
+
+
+def find_executable(preference: str) -> str:
+    """The keydance executable: the preference if set, else the one on PATH."""
+    if preference:
+        path = bpy.path.abspath(preference)
+        if os.path.isfile(path) and os.access(path, os.X_OK):
+            return path
+        raise FillError(f"keydance executable not found at {path} (add-on preferences)")
+    found = shutil.which("keydance")
+    if found is None:
+        raise FillError("keydance executable not found: the add-on preference is empty and there is "
+                        f"no 'keydance' on PATH ({os.environ.get('PATH', '')})")
+    return found
+
+
+def action_fcurves(obj) -> list:
+    """The F-curves of the object's action (Blender 4.4+ slotted actions, or the older list)."""
+    ad = obj.animation_data
+    if ad is None or ad.action is None:
+        return []
+    action = ad.action
+    if hasattr(action, "fcurves") and not hasattr(action, "layers"):
+        return list(action.fcurves)
+    from bpy_extras import anim_utils
+
+    bag = anim_utils.action_get_channelbag_for_slot(action, ad.action_slot)
+    return list(bag.fcurves) if bag is not None else []
+
+
+def keyed_frames(obj, scene) -> list[int]:
+    """Frames (scene frame numbers) that carry a key on any F-curve of the object, in the scene range."""
+    frames = {round(kp.co.x) for fc in action_fcurves(obj) for kp in fc.keyframe_points}
+    return sorted(f for f in frames if scene.frame_start <= f <= scene.frame_end)
+
+
+def check_request(obj, scene) -> list[int]:
+    """The user's keyed frames, or FillError saying why this armature cannot be filled."""
+    if obj is None or obj.type != 'ARMATURE':
+        raise FillError("the active object is not an armature")
+    frames = keyed_frames(obj, scene)
+    if len(frames) < 2:
+        raise FillError(f"'{obj.name}' needs keys on at least two frames in the scene range "
+                        f"({scene.frame_start}-{scene.frame_end}); it has {len(frames)}")
+    for a, b in itertools.pairwise(frames):
+        if not MIN_LENGTH <= b - a <= MAX_LENGTH:
+            raise FillError(f"keyed frames {a} and {b} are {b - a} frames apart; keydance fills "
+                            f"{MIN_LENGTH} to {MAX_LENGTH} frames per segment")
+    return frames
+
+
+def y_up_matrix():
+    """Blender armature space (Z up) -> the BVH space keydance reads (Y up): the inverse of what
+    Blender's BVH importer applies with its default axes."""
+    return axis_conversion(from_forward='-Z', from_up='Y').to_4x4().inverted()
+
+
+def export_y_up(context, obj, path: str, frame_start: int, frame_end: int, scale_to_cm: float) -> None:
+    """Write the armature's frames frame_start..frame_end to a Y-up BVH in cm with Blender's exporter."""
+    tmp = obj.copy()
+    tmp.data = obj.data.copy()
+    context.scene.collection.objects.link(tmp)
+    try:
+        tmp.data.transform(y_up_matrix())
+        with context.temp_override(active_object=tmp, object=tmp, selected_objects=[tmp]):
+            bpy.ops.export_anim.bvh(filepath=path, frame_start=frame_start, frame_end=frame_end,
+                                    global_scale=scale_to_cm)
+    finally:
+        data = tmp.data
+        bpy.data.objects.remove(tmp)
+        bpy.data.armatures.remove(data)
+
+
+def run_keydance(req: Request, bvh: str, frames: list[int], out: str) -> None:
+    """keydance synthesize on the exported file; its one-line error becomes FillError as it is."""
+    first = frames[0]
+    cmd = [req.executable, "synthesize", "--checkpoint", bpy.path.abspath(req.checkpoint),
+           "--keyframes", *[f"{bvh}@{f - first}" for f in frames],
+           "--lengths", *[str(b - a) for a, b in itertools.pairwise(frames)],
+           "--trajectory", req.trajectory, "--velocity-scale", repr(float(req.velocity_scale)),
+           "--out", out]
+    if req.foot_lock:
+        cmd.append("--foot-lock")
+    if req.variants > 1:
+        cmd += ["--variants", str(req.variants)]
+    try:
+        done = subprocess.run(cmd, check=False, capture_output=True, text=True)
+    except OSError as e:
+        raise FillError(f"could not run {req.executable}: {e}") from e
+    if done.returncode != 0:
+        lines = [ln for ln in done.stderr.strip().splitlines() if ln.strip()]
+        raise FillError(lines[-1] if lines else f"keydance exited with status {done.returncode}")
+
+
+def variant_paths(out: str, k: int) -> list[str]:
+    """keydance's names for K variants: OUT, OUT-v1, ..."""
+    stem, ext = os.path.splitext(out)
+    return [out] + [f"{stem}-v{i}{ext}" for i in range(1, k)]
+
+
+def import_poses(context, path: str, obj, first: int, last: int, scale_to_cm: float) -> dict:
+    """Armature-space pose matrices {frame: {bone: Matrix}} for the original armature's bones,
+    read from a keydance BVH imported with Blender's importer (default axes: Y up -> Z up)."""
+    before = set(bpy.data.objects)
+    actions_before = set(bpy.data.actions)
+    bpy.ops.import_anim.bvh(filepath=path, frame_start=first, global_scale=1.0 / scale_to_cm,
+                            update_scene_fps=False, update_scene_duration=False, use_fps_scale=False)
+    new = [o for o in bpy.data.objects if o not in before]
+    try:
+        imp = next(o for o in new if o.type == 'ARMATURE')
+        missing = [b.name for b in obj.data.bones if b.name not in imp.data.bones]
+        if missing:
+            raise FillError(f"keydance's result has no bones named {', '.join(missing[:5])}")
+        poses = {}
+        for f in range(first, last + 1):
+            context.scene.frame_set(f)
+            poses[f] = {}
+            for b in obj.data.bones:
+                ip = imp.pose.bones[b.name]
+                # the joint's rigid motion from rest, independent of the importer's bone rolls
+                delta = ip.matrix @ imp.data.bones[b.name].matrix_local.inverted()
+                poses[f][b.name] = delta @ b.matrix_local
+        return poses
+    finally:
+        for o in new:
+            data = o.data
+            bpy.data.objects.remove(o)
+            if isinstance(data, bpy.types.Armature):
+                bpy.data.armatures.remove(data)
+        for a in set(bpy.data.actions) - actions_before:
+            bpy.data.actions.remove(a)
+
+
+def basis_matrices(obj, pose: dict) -> dict:
+    """Armature-space pose matrices -> each bone's matrix_basis (its keyable local transform)."""
+    out = {}
+    for b in obj.data.bones:
+        if b.parent is None:
+            out[b.name] = b.matrix_local.inverted() @ pose[b.name]
+        else:
+            p = b.parent
+            out[b.name] = (b.matrix_local.inverted() @ p.matrix_local @ pose[p.name].inverted()
+                           @ pose[b.name])
+    return out
+
+
+def _has_key(fcurves: dict, path: str, index: int, frame: int) -> bool:
+    fc = fcurves.get((path, index))
+    return fc is not None and any(round(kp.co.x) == frame for kp in fc.keyframe_points)
+
+
+def _bone_path(pb, attr: str) -> str:
+    return f'pose.bones["{bpy.utils.escape_identifier(pb.name)}"].{attr}'
+
+
+def _channels(pb, animated: set[str]) -> list[str]:
+    """The properties the fill keys on a bone: its rotation in its own rotation mode, and its
+    location for a root bone or one whose location is already animated (keydance keeps bone lengths)."""
+    mode = pb.rotation_mode
+    rot = {'QUATERNION': "rotation_quaternion", 'AXIS_ANGLE': "rotation_axis_angle"}.get(mode, "rotation_euler")
+    moves = pb.bone.parent is None or _bone_path(pb, "location") in animated
+    return (["location"] if moves else []) + [rot]
+
+
+def hold_user_keys(context, obj, frames: list[int], animated: set[str]) -> None:
+    """Key every channel the fill will write on the user's keyed frames where it has no key yet,
+    with the value it has now, so the new keys cannot change those poses."""
+    for f in frames:
+        context.scene.frame_set(f)
+        fcurves = {(fc.data_path, fc.array_index): fc for fc in action_fcurves(obj)}
+        for pb in obj.pose.bones:
+            for attr in _channels(pb, animated):
+                path = _bone_path(pb, attr)
+                for i in range(len(getattr(pb, attr))):
+                    if not _has_key(fcurves, path, i, f):
+                        pb.keyframe_insert(attr, index=i, frame=f, group=pb.name)
+
+
+def write_keys(obj, poses: dict, user_frames: list[int], animated: set[str], progress=None) -> int:
+    """Key the poses on every frame strictly between the user's keyed frames; returns keys written."""
+    keep = set(user_frames)
+    prev_euler = {}
+    n = 0
+    for k, f in enumerate(sorted(poses)):
+        if f in keep or not user_frames[0] < f < user_frames[-1]:
+            continue
+        basis = basis_matrices(obj, poses[f])
+        for pb in obj.pose.bones:
+            loc, quat, _ = basis[pb.name].decompose()
+            chans = _channels(pb, animated)
+            if "location" in chans:
+                pb.location = loc
+            if pb.rotation_mode == 'QUATERNION':
+                pb.rotation_quaternion = quat
+            elif pb.rotation_mode == 'AXIS_ANGLE':
+                axis, angle = quat.to_axis_angle()
+                pb.rotation_axis_angle = (angle, *axis)
+            else:
+                e = quat.to_euler(pb.rotation_mode, prev_euler.get(pb.name, pb.rotation_euler))
+                prev_euler[pb.name] = e
+                pb.rotation_euler = e
+            for attr in chans:
+                pb.keyframe_insert(attr, frame=f, group=pb.name)
+                n += 1
+        if progress is not None:
+            progress(k)
+    return n
+
+
+def fill(context, obj, req: Request, progress=None) -> list[str]:
+    """Fill obj's action between its keyed frames. With req.variants > 1 the K results go to new
+    actions '<action>.keydance.v0' ... (v0 assigned, the original kept); returns the actions written.
+    Raises FillError before anything is changed."""
+    scene = context.scene
+    frames = check_request(obj, scene)
+    req.executable = find_executable(req.executable)
+    if not req.checkpoint or not os.path.isfile(bpy.path.abspath(req.checkpoint)):
+        raise FillError(f"checkpoint not found: {bpy.path.abspath(req.checkpoint) or '(empty)'}")
+    step = progress or (lambda _v: None)
+    saved = (scene.frame_current, scene.frame_start, scene.frame_end, context.view_layer.objects.active,
+             [o for o in context.view_layer.objects if o.select_get()])
+    try:
+        with tempfile.TemporaryDirectory(prefix="keydance-") as tmp:
+            bvh, out = os.path.join(tmp, "keys.bvh"), os.path.join(tmp, "out.bvh")
+            export_y_up(context, obj, bvh, frames[0], frames[-1], req.scale_to_cm)
+            step(5)
+            run_keydance(req, bvh, frames, out)
+            step(50)
+            all_poses = [import_poses(context, p, obj, frames[0], frames[-1], req.scale_to_cm)
+                         for p in variant_paths(out, req.variants)]
+            step(60)
+        # From here on the action changes (the operator's undo step restores it).
+        original = obj.animation_data.action
+        written = []
+        for k, poses in enumerate(all_poses):
+            if req.variants > 1:
+                action = original.copy()
+                action.name = f"{original.name}.keydance.v{k}"
+                slot = obj.animation_data.action_slot if hasattr(obj.animation_data, "action_slot") else None
+                obj.animation_data.action = action
+                if slot is not None and hasattr(action, "slots"):
+                    obj.animation_data.action_slot = action.slots[slot.identifier]
+            animated = {fc.data_path for fc in action_fcurves(obj)}
+            hold_user_keys(context, obj, frames, animated)
+            base, span = 60 + 40.0 * k / len(all_poses), 40.0 / len(all_poses) / len(poses)
+            write_keys(obj, poses, frames, animated, lambda i, base=base, span=span: step(base + span * i))
+            written.append(obj.animation_data.action.name)
+        if req.variants > 1:
+            original.use_fake_user = True
+            obj.animation_data.action = bpy.data.actions[written[0]]
+        return written
+    finally:
+        frame, start, end, active, selected = saved
+        scene.frame_start, scene.frame_end = start, end
+        scene.frame_set(frame)
+        for o in context.view_layer.objects:
+            o.select_set(o in selected)
+        context.view_layer.objects.active = active

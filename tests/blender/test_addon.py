@@ -1,0 +1,264 @@
+"""The Blender add-on end to end: a Cyprus clip imported with Blender's importer, three keys kept,
+"Fill between keys" run headless with the shipped cyprus checkpoint, compared with the keydance
+CLI on the same request and with Blender's own interpolation."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+try:
+    import bpy
+except ImportError:  # the main venv: conftest.py marks every test here skipped
+    bpy = None
+
+REPO = Path(__file__).resolve().parents[2]
+ADDON_PARENT = REPO / "blender"
+KEYDANCE = REPO / ".venv" / "bin" / "keydance"
+CYPRUS_CK = REPO / "checkpoints" / "cyprus.pt"
+MELODY_CK = REPO / "checkpoints" / "melody.pt"
+CLIP = REPO.parent / "shared" / "data" / "cyprus" / "authors-23joint" / "Andria_Afraid_v1.bvh"
+
+KEYS = (1, 61, 161)  # 60 and 100 frames apart
+
+
+@pytest.fixture(scope="module")
+def addon():
+    """The add-on, registered in a bare Blender session, its executable set to the project's keydance."""
+    import addon_utils
+
+    if not KEYDANCE.is_file():
+        pytest.skip(f"keydance executable not found at {KEYDANCE} (run `make install`)")
+    if not CLIP.is_file():
+        pytest.skip(f"motion data not found at {CLIP}")
+    sys.path.insert(0, str(ADDON_PARENT))
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    mod = addon_utils.enable("keydance_blender", default_set=True, handle_error=None)
+    assert mod is not None, "the add-on did not register"
+    bpy.context.preferences.addons["keydance_blender"].preferences.executable = str(KEYDANCE)
+    yield mod
+    addon_utils.disable("keydance_blender")
+    sys.path.remove(str(ADDON_PARENT))
+
+
+def _fill_module():
+    from keydance_blender import fill
+
+    return fill
+
+
+def _import_clip(keys=KEYS):
+    """Andria_Afraid_v1 through Blender's importer, every F-curve cut down to keys on ``keys``."""
+    for o in list(bpy.data.objects):
+        bpy.data.objects.remove(o)
+    for a in list(bpy.data.actions):
+        bpy.data.actions.remove(a)
+    bpy.ops.import_anim.bvh(filepath=str(CLIP))
+    obj = bpy.context.view_layer.objects.active
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 250
+    for fc in _fill_module().action_fcurves(obj):
+        values = [fc.evaluate(f) for f in keys]
+        fc.keyframe_points.clear()
+        for f, v in zip(keys, values):
+            fc.keyframe_points.insert(f, v)
+    return obj
+
+
+def _heads(obj, frames) -> np.ndarray:
+    """(F, J, 3) armature-space joint positions (bone heads), Blender units = cm here."""
+    scene = bpy.context.scene
+    out = []
+    for f in frames:
+        scene.frame_set(f)
+        out.append([list(pb.head) for pb in obj.pose.bones])
+    return np.array(out)
+
+
+def _snapshot(obj):
+    """Every key of the object's action: {(path, index): [(frame, value), ...]}."""
+    return {(fc.data_path, fc.array_index): [tuple(kp.co) for kp in fc.keyframe_points]
+            for fc in _fill_module().action_fcurves(obj)}
+
+
+def _settings(checkpoint=CYPRUS_CK):
+    s = bpy.context.scene.keydance
+    s.checkpoint = str(checkpoint)
+    s.trajectory = 'clip'
+    s.velocity_scale = 1.0
+    s.foot_lock = False
+    s.variants = 1
+    s.scale_to_cm = 1.0
+    return s
+
+
+def test_fill_between_keys_matches_the_cli(addon, tmp_path):
+    fill = _fill_module()
+    obj = _import_clip()
+    _settings()
+    frames = list(range(KEYS[0], KEYS[-1] + 1))
+    before = _heads(obj, frames)  # Blender's own interpolation of the three keys
+
+    # The same request through the CLI, on the file the add-on exports.
+    bvh, npz = tmp_path / "keys.bvh", tmp_path / "cli.npz"
+    fill.export_y_up(bpy.context, obj, str(bvh), KEYS[0], KEYS[-1], 1.0)
+    cli = subprocess.run([str(KEYDANCE), "synthesize", "--checkpoint", str(CYPRUS_CK),
+                          "--keyframes", *[f"{bvh}@{k - KEYS[0]}" for k in KEYS],
+                          "--lengths", "60", "100", "--trajectory", "clip", "--velocity-scale", "1.0",
+                          "--out", str(npz)], check=False, capture_output=True, text=True, timeout=600)
+    assert cli.returncode == 0, cli.stderr
+    ref = np.load(npz)
+    assert ref["positions"].shape[0] == len(frames)
+
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
+    assert bpy.context.view_layer.objects.active == obj
+    after = _heads(obj, frames)
+
+    # The user's keys: the same poses, and the same keys.
+    key_rows = [f - KEYS[0] for f in KEYS]
+    key_err = np.linalg.norm(after[key_rows] - before[key_rows], axis=-1)
+    assert key_err.max() < 0.1, key_err.max()
+
+    # A key on every frame between (every rotation channel of every bone).
+    for fc in fill.action_fcurves(obj):
+        keyed = {round(kp.co.x) for kp in fc.keyframe_points}
+        assert set(frames) <= keyed, fc.data_path
+
+    # The CLI's poses, in keydance's world (Y up): armature space turned by the add-on's matrix.
+    m = np.array(fill.y_up_matrix())[:3, :3]
+    names = [pb.name for pb in obj.pose.bones]
+    order = [names.index(j) for j in ref["joints"]]
+    world = after[:, order] @ m.T
+    per_joint = np.linalg.norm(world - ref["positions"], axis=-1)
+    inner = slice(1, -1)
+    assert per_joint[inner].mean() < 1.0, per_joint[inner].mean()
+
+    # The model ran: far from Blender's interpolation of the same keys.
+    moved = np.linalg.norm(after - before, axis=-1)
+    assert moved.mean() > 5.0, moved.mean()
+    print(f"keys {key_err.max():.4f} cm max; add-on vs CLI {per_joint[inner].mean():.4f} cm mean, "
+          f"{per_joint.max():.4f} max; vs Blender interpolation {moved.mean():.2f} cm mean")
+
+
+def _cancelled_unchanged(message: str):
+    """The operator cancels with an error report matching ``message`` and leaves the action as it was.
+    (Called from Python, an operator that reports an error and returns {'CANCELLED'} raises
+    RuntimeError carrying the report.)"""
+    armature = next(o for o in bpy.data.objects if o.type == 'ARMATURE')
+    before = _snapshot(armature)
+    with pytest.raises(RuntimeError, match=message):
+        bpy.ops.keydance.fill_between_keys()
+    assert _snapshot(armature) == before
+
+
+def test_not_an_armature(addon):
+    _import_clip()
+    _settings()
+    empty = bpy.data.objects.new("not-an-armature", None)
+    bpy.context.scene.collection.objects.link(empty)
+    bpy.context.view_layer.objects.active = empty
+    _cancelled_unchanged("not an armature")
+    with pytest.raises(_fill_module().FillError, match="not an armature"):
+        _fill_module().check_request(empty, bpy.context.scene)
+
+
+def test_fewer_than_two_keys(addon):
+    obj = _import_clip(keys=(1,))
+    _settings()
+    _cancelled_unchanged("at least two frames")
+    with pytest.raises(_fill_module().FillError, match="at least two frames"):
+        _fill_module().check_request(obj, bpy.context.scene)
+
+
+def test_segment_too_short(addon):
+    obj = _import_clip(keys=(1, 4))
+    _settings()
+    _cancelled_unchanged("3 frames apart")
+    with pytest.raises(_fill_module().FillError, match="3 frames apart"):
+        _fill_module().check_request(obj, bpy.context.scene)
+
+
+def test_missing_executable(addon):
+    _import_clip()
+    _settings()
+    prefs = bpy.context.preferences.addons["keydance_blender"].preferences
+    prefs.executable = "/nonexistent/keydance"
+    try:
+        _cancelled_unchanged("not found at /nonexistent/keydance")
+        with pytest.raises(_fill_module().FillError, match="/nonexistent/keydance"):
+            _fill_module().find_executable(prefs.executable)
+    finally:
+        prefs.executable = str(KEYDANCE)
+
+
+def test_keydance_error_passed_through(addon):
+    """A cyprus armature with the melody checkpoint: keydance refuses it (exit 2), nothing changes."""
+    obj = _import_clip()
+    _settings(checkpoint=MELODY_CK)
+    _cancelled_unchanged("keydance: error")
+    req = _fill_module().Request(executable=str(KEYDANCE), checkpoint=str(MELODY_CK))
+    with pytest.raises(_fill_module().FillError, match="keydance: error"):
+        _fill_module().fill(bpy.context, obj, req)
+
+
+def _zip_addon(out: Path) -> Path:
+    """The zip `make blender-addon` builds without Blender's CLI: the folder's files at the top level."""
+    import zipfile
+
+    src = ADDON_PARENT / "keydance_blender"
+    with zipfile.ZipFile(out, "w") as z:
+        for f in sorted(src.glob("*.py")) + [src / "blender_manifest.toml"]:
+            z.write(f, f.name)
+    return out
+
+
+def test_zip_installs_as_an_extension(tmp_path):
+    """Blender's extension validator accepts the zip, and Blender installs and enables it (in a fresh
+    Blender process with its own user folder, so nothing outside tmp_path is touched)."""
+    import os
+
+    zipped = _zip_addon(tmp_path / "keydance_blender.zip")
+    cli = Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
+    check = subprocess.run([sys.executable, str(cli), "validate", str(zipped)], check=False,
+                           capture_output=True, text=True, timeout=120)
+    assert check.returncode == 0, check.stdout + check.stderr
+    script = (
+        "import bpy\n"
+        f"r = bpy.ops.extensions.package_install_files(filepath={str(zipped)!r}, repo='user_default', "
+        "enable_on_install=True)\n"
+        "assert r == {'FINISHED'}, r\n"
+        "assert 'bl_ext.user_default.keydance' in bpy.context.preferences.addons.keys()\n"
+        "assert hasattr(bpy.types.Scene, 'keydance') and hasattr(bpy.ops.keydance, 'fill_between_keys')\n"
+        "print('installed')\n"
+    )
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
+    run = subprocess.run([sys.executable, "-c", script], check=False, capture_output=True, text=True,
+                         env=env, timeout=120)
+    assert run.returncode == 0 and "installed" in run.stdout, run.stdout[-2000:] + run.stderr[-2000:]
+
+
+def test_variants_become_actions(addon):
+    """--variants 2: two new actions '<action>.keydance.v0/.v1', different from each other; the
+    original action keeps its keys."""
+    obj = _import_clip(keys=(1, 41, 81))
+    s = _settings()
+    s.variants = 2
+    original = obj.animation_data.action
+    before = _snapshot(obj)
+    assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
+    names = [f"{original.name}.keydance.v{k}" for k in range(2)]
+    assert obj.animation_data.action.name == names[0]
+    poses = []
+    for name in names:
+        obj.animation_data.action = bpy.data.actions[name]
+        assert _fill_module().keyed_frames(obj, bpy.context.scene) == list(range(1, 82))
+        poses.append(_heads(obj, range(1, 82)))
+    apart = np.linalg.norm(poses[0] - poses[1], axis=-1)
+    assert apart[[0, 40, 80]].max() < 0.1 and apart.mean() > 0.5, apart.mean()
+    obj.animation_data.action = original
+    assert _snapshot(obj) == before
