@@ -153,3 +153,24 @@ def test_demo_writes_a_melody_bvh(checkpoint, tmp_path):
     print(f"demo.bvh: {err:.3f} cm per joint from demo.npz, keyframes {key:.3f} cm; its bones differ from its "
           f"clip's medians by {noise:.3f} cm")
     assert back.shape == exact.shape and err < NOISE_RATIO * noise and key < 1.5
+
+
+def test_cli_convert_writes_a_melody_clip_as_bvh(clip, tmp_path):
+    """`keydance convert` of a melody clip to .bvh: the clip on its rig, read back by both readers
+    within the clip's bone-length noise."""
+    from keydance.io import load_motion
+
+    out = tmp_path / "clip.bvh"
+    p = run_cli("convert", CLIP, "-o", out)
+    assert p.returncode == 0, p.stderr
+    assert "BVH rig of points skeleton 'melody'" in p.stdout
+    skel = clip.skeleton
+    pos = clip.select(skel.joints)
+    back = load_motion(out)
+    assert back.has_rotations and back.skeleton is not None and back.skeleton.name == "melody"
+    ours = back.select(skel.joints)
+    theirs = world_positions_bvhio(out, skel.joints)
+    assert np.abs(ours - theirs).max() < 1e-3
+    err = _mean_cm(ours, pos)
+    print(f"convert {CLIP.name} -> .bvh: {err:.3f} cm per joint from the clip")
+    assert err < NOISE_RATIO * _bone_noise(pos, skel) and err < 1.5  # 1.20 cm measured

@@ -9,7 +9,15 @@ from __future__ import annotations
 import shutil
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import (
+    BoolProperty,
+    EnumProperty,
+    FloatProperty,
+    FloatVectorProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 from . import fill as _fill
 
@@ -39,11 +47,23 @@ class KeydanceSettings(bpy.types.PropertyGroup):
             ('clip', "Armature's root keys", "The root's own path as Blender interpolates its keys"),
             ('spline', "Spline", "A smooth path through the keyed roots"),
             ('line', "Line", "Straight lines between the keyed roots"),
+            ('arc', "Arc", "A circular arc of the given radius between the keyed roots"),
+            ('jump', "Jump", "A spline with a jump of the given height over each segment's middle"),
         ],
         default='clip',
     )
+    arc_radius: FloatProperty(name="Arc radius (cm)", description="keydance --trajectory arc:RADIUS "
+                              "(> 0 turns left, < 0 right)", default=150.0)
+    jump_height: FloatProperty(name="Jump height (cm)", description="keydance --trajectory spline+jump:HEIGHT",
+                               default=30.0, min=0.0)
     velocity_scale: FloatProperty(name="Velocity scale", description="keydance --velocity-scale",
                                   default=1.0, min=0.05, soft_max=3.0)
+    part_scales: FloatVectorProperty(
+        name="Part scales", size=len(_fill.PARTS), default=(1.0,) * len(_fill.PARTS), min=0.05, soft_max=3.0,
+        description="Velocity multipliers of " + ", ".join(_fill.PARTS) + " (keydance --part-scale)")
+    bone_map: StringProperty(name="Bone map", subtype='FILE_PATH',
+                             description='TOML of checkpoint joint = "armature bone" pairs, for an armature '
+                             "whose bones are named otherwise (empty: the names as they are)")
     foot_lock: BoolProperty(name="Foot lock", description="Pin planted feet (keydance --foot-lock)",
                             default=False)
     variants: IntProperty(name="Variants", description="Candidates to generate, each its own action "
@@ -66,8 +86,10 @@ class KEYDANCE_OT_fill(bpy.types.Operator):
     def execute(self, context):
         s = context.scene.keydance
         req = _fill.Request(executable=preferences(context).executable, checkpoint=s.checkpoint,
-                            trajectory=s.trajectory, velocity_scale=s.velocity_scale,
-                            foot_lock=s.foot_lock, variants=s.variants, scale_to_cm=s.scale_to_cm)
+                            trajectory=s.trajectory, arc_radius=s.arc_radius, jump_height=s.jump_height,
+                            velocity_scale=s.velocity_scale, part_scales=dict(zip(_fill.PARTS, s.part_scales)),
+                            foot_lock=s.foot_lock, variants=s.variants, scale_to_cm=s.scale_to_cm,
+                            bone_map=s.bone_map)
         wm = context.window_manager
         wm.progress_begin(0, 100)
         try:
@@ -97,7 +119,18 @@ class KEYDANCE_PT_panel(bpy.types.Panel):
             frames = _fill.keyed_frames(obj, context.scene)
             layout.label(text=f"{obj.name}: {len(frames)} keyed frames", icon='ARMATURE_DATA')
         s = context.scene.keydance
-        for name in ("checkpoint", "trajectory", "velocity_scale", "foot_lock", "variants", "scale_to_cm"):
+        layout.prop(s, "checkpoint")
+        layout.prop(s, "bone_map")
+        layout.prop(s, "trajectory")
+        if s.trajectory == 'arc':
+            layout.prop(s, "arc_radius")
+        elif s.trajectory == 'jump':
+            layout.prop(s, "jump_height")
+        layout.prop(s, "velocity_scale")
+        col = layout.column(align=True, heading="Part scales")
+        for i, part in enumerate(_fill.PARTS):
+            col.prop(s, "part_scales", index=i, text=part.replace("_", " "))
+        for name in ("foot_lock", "variants", "scale_to_cm"):
             layout.prop(s, name)
         layout.operator(KEYDANCE_OT_fill.bl_idname, icon='ANIM')
 

@@ -18,12 +18,14 @@ import os
 import shutil
 import subprocess
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import bpy
+import tomllib
 from bpy_extras.io_utils import axis_conversion
 
 MIN_LENGTH, MAX_LENGTH = 5, 400  # keydance's limits per segment
+PARTS = ("trunk", "left_arm", "right_arm", "left_leg", "right_leg")  # keydance's body parts
 TRANSFORM_PATHS = ("location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle")
 
 
@@ -37,11 +39,27 @@ class Request:
 
     executable: str
     checkpoint: str
-    trajectory: str = "clip"
+    trajectory: str = "clip"  # clip, spline, line, arc, jump
+    arc_radius: float = 150.0  # cm, for trajectory arc (> 0 turns left)
+    jump_height: float = 30.0  # cm, for trajectory jump (a jump over each segment's middle)
     velocity_scale: float = 1.0
+    part_scales: dict[str, float] = field(default_factory=dict)  # part -> multiplier (1 = as is)
     foot_lock: bool = False
     variants: int = 1
     scale_to_cm: float = 1.0  # Blender units times this = cm
+    bone_map: str = ""  # TOML of checkpoint joint = "armature bone" pairs, or empty
+
+    def trajectory_spec(self) -> str:
+        """keydance's --trajectory for the panel's choice."""
+        if self.trajectory == "arc":
+            return f"arc:{self.arc_radius:g}"
+        if self.trajectory == "jump":
+            return f"spline+jump:{self.jump_height:g}"
+        return self.trajectory
+
+    def part_scale_spec(self) -> str:
+        """keydance's --part-scale, or '' when every part is as is."""
+        return ",".join(f"{p}={self.part_scales[p]:g}" for p in PARTS if self.part_scales.get(p, 1.0) != 1.0)
 
 
 def find_executable(preference: str) -> str:
@@ -93,6 +111,55 @@ def check_request(obj, scene) -> list[int]:
     return frames
 
 
+def load_bone_map(path: str, obj) -> dict[str, str]:
+    """{armature bone: checkpoint joint} from a TOML file of ``joint = "bone"`` pairs (at the top
+    level or under ``[bones]``); bones it does not name keep their own names. FillError for a file
+    that is missing or not TOML, a value that is not a name, or a bone the armature lacks."""
+    if not path:
+        return {}
+    path = bpy.path.abspath(path)
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except OSError as e:
+        raise FillError(f"bone map {path}: {e.strerror or e}") from e
+    except tomllib.TOMLDecodeError as e:
+        raise FillError(f"bone map {path}: not TOML ({e})") from e
+    pairs = doc["bones"] if isinstance(doc.get("bones"), dict) else doc
+    for ours, theirs in pairs.items():
+        if not isinstance(theirs, str):
+            raise FillError(f'bone map {path}: {ours} must be a bone name in quotes ({ours} = "BoneName")')
+    renamed = {theirs: ours for ours, theirs in pairs.items()}
+    if len(renamed) < len(pairs):
+        twice = sorted({t for t in pairs.values() if list(pairs.values()).count(t) > 1})
+        raise FillError(f"bone map {path}: bone {twice[0]!r} is mapped to more than one joint")
+    missing = [b for b in renamed if b not in obj.data.bones]
+    if missing:
+        raise FillError(f"bone map {path}: armature '{obj.name}' has no bone named {', '.join(missing[:5])}")
+    final = [renamed.get(b.name, b.name) for b in obj.data.bones]
+    clash = sorted({n for n in final if final.count(n) > 1})
+    if clash:
+        raise FillError(f"bone map {path}: two bones would be named {clash[0]!r} (map or rename the other)")
+    return renamed
+
+
+def rename_bvh_joints(path: str, names: dict[str, str]) -> None:
+    """Rename the ROOT and JOINT lines of a BVH file in place ({old: new})."""
+    if not names:
+        return
+    with open(path, encoding="utf-8") as fh:
+        lines = fh.read().split("\n")
+    for i, line in enumerate(lines):
+        if line.startswith("MOTION"):
+            break
+        head = line.lstrip()
+        for kw in ("ROOT ", "JOINT "):
+            if head.startswith(kw) and head[len(kw):].strip() in names:
+                lines[i] = line[:len(line) - len(head)] + kw + names[head[len(kw):].strip()]
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write("\n".join(lines))
+
+
 def y_up_matrix():
     """Blender armature space (Z up) -> the BVH space keydance reads (Y up): the inverse of what
     Blender's BVH importer applies with its default axes."""
@@ -121,8 +188,10 @@ def run_keydance(req: Request, bvh: str, frames: list[int], out: str) -> None:
     cmd = [req.executable, "synthesize", "--checkpoint", bpy.path.abspath(req.checkpoint),
            "--keyframes", *[f"{bvh}@{f - first}" for f in frames],
            "--lengths", *[str(b - a) for a, b in itertools.pairwise(frames)],
-           "--trajectory", req.trajectory, "--velocity-scale", repr(float(req.velocity_scale)),
+           "--trajectory", req.trajectory_spec(), "--velocity-scale", repr(float(req.velocity_scale)),
            "--out", out]
+    if req.part_scale_spec():
+        cmd += ["--part-scale", req.part_scale_spec()]
     if req.foot_lock:
         cmd.append("--foot-lock")
     if req.variants > 1:
@@ -133,7 +202,10 @@ def run_keydance(req: Request, bvh: str, frames: list[int], out: str) -> None:
         raise FillError(f"could not run {req.executable}: {e}") from e
     if done.returncode != 0:
         lines = [ln for ln in done.stderr.strip().splitlines() if ln.strip()]
-        raise FillError(lines[-1] if lines else f"keydance exited with status {done.returncode}")
+        message = lines[-1] if lines else f"keydance exited with status {done.returncode}"
+        if "missing joint" in message:
+            message += " (bones named otherwise: set a bone map in the keydance panel)"
+        raise FillError(message)
 
 
 def variant_paths(out: str, k: int) -> list[str]:
@@ -142,9 +214,12 @@ def variant_paths(out: str, k: int) -> list[str]:
     return [out] + [f"{stem}-v{i}{ext}" for i in range(1, k)]
 
 
-def import_poses(context, path: str, obj, first: int, last: int, scale_to_cm: float) -> dict:
+def import_poses(context, path: str, obj, first: int, last: int, scale_to_cm: float,
+                 renamed: dict[str, str] | None = None) -> dict:
     """Armature-space pose matrices {frame: {bone: Matrix}} for the original armature's bones,
-    read from a keydance BVH imported with Blender's importer (default axes: Y up -> Z up)."""
+    read from a keydance BVH imported with Blender's importer (default axes: Y up -> Z up); the
+    file's joint of a bone is ``renamed.get(bone, bone)``."""
+    renamed = renamed or {}
     before = set(bpy.data.objects)
     actions_before = set(bpy.data.actions)
     bpy.ops.import_anim.bvh(filepath=path, frame_start=first, global_scale=1.0 / scale_to_cm,
@@ -152,7 +227,8 @@ def import_poses(context, path: str, obj, first: int, last: int, scale_to_cm: fl
     new = [o for o in bpy.data.objects if o not in before]
     try:
         imp = next(o for o in new if o.type == 'ARMATURE')
-        missing = [b.name for b in obj.data.bones if b.name not in imp.data.bones]
+        src = {b.name: renamed.get(b.name, b.name) for b in obj.data.bones}
+        missing = [j for j in src.values() if j not in imp.data.bones]
         if missing:
             raise FillError(f"keydance's result has no bones named {', '.join(missing[:5])}")
         poses = {}
@@ -160,9 +236,9 @@ def import_poses(context, path: str, obj, first: int, last: int, scale_to_cm: fl
             context.scene.frame_set(f)
             poses[f] = {}
             for b in obj.data.bones:
-                ip = imp.pose.bones[b.name]
+                ip = imp.pose.bones[src[b.name]]
                 # the joint's rigid motion from rest, independent of the importer's bone rolls
-                delta = ip.matrix @ imp.data.bones[b.name].matrix_local.inverted()
+                delta = ip.matrix @ imp.data.bones[src[b.name]].matrix_local.inverted()
                 poses[f][b.name] = delta @ b.matrix_local
         return poses
     finally:
@@ -260,6 +336,7 @@ def fill(context, obj, req: Request, progress=None) -> list[str]:
     req.executable = find_executable(req.executable)
     if not req.checkpoint or not os.path.isfile(bpy.path.abspath(req.checkpoint)):
         raise FillError(f"checkpoint not found: {bpy.path.abspath(req.checkpoint) or '(empty)'}")
+    renamed = load_bone_map(req.bone_map, obj)
     step = progress or (lambda _v: None)
     saved = (scene.frame_current, scene.frame_start, scene.frame_end, context.view_layer.objects.active,
              [o for o in context.view_layer.objects if o.select_get()])
@@ -267,10 +344,11 @@ def fill(context, obj, req: Request, progress=None) -> list[str]:
         with tempfile.TemporaryDirectory(prefix="keydance-") as tmp:
             bvh, out = os.path.join(tmp, "keys.bvh"), os.path.join(tmp, "out.bvh")
             export_y_up(context, obj, bvh, frames[0], frames[-1], req.scale_to_cm)
+            rename_bvh_joints(bvh, renamed)
             step(5)
             run_keydance(req, bvh, frames, out)
             step(50)
-            all_poses = [import_poses(context, p, obj, frames[0], frames[-1], req.scale_to_cm)
+            all_poses = [import_poses(context, p, obj, frames[0], frames[-1], req.scale_to_cm, renamed)
                          for p in variant_paths(out, req.variants)]
             step(60)
         # From here on the action changes (the operator's undo step restores it).

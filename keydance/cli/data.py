@@ -12,7 +12,26 @@ def _convert(args) -> None:
     from keydance.io import load_motion, save_motion
 
     motion = load_motion(args.input, skeleton=args.skeleton, drop_joints=args.drop_joints)
+    if Path(args.output).suffix.lower() == ".bvh" and not motion.has_rotations and motion.skeleton is not None:
+        motion = _points_to_rig(motion)
     save_motion(motion, args.output, inputs=[args.input])
+
+
+def _points_to_rig(motion):
+    """A points skeleton's clip (melody) on its BVH rig: the clip's median bones, its first frame as
+    the rest pose, rotations by IK (keydance.synthesis.rig; docs/point-bvh.md)."""
+    import numpy as np
+
+    from keydance.synthesis.rig import PointsRig
+
+    skel = motion.skeleton
+    positions = motion.select(skel.joints)
+    rigged = PointsRig.from_clip(skel, positions, motion.fps).solve(positions)
+    err = np.linalg.norm(rigged.select(skel.joints) - positions, axis=-1)
+    print(f"BVH rig of points skeleton {skel.name!r}: joints {err.mean():.2f} cm from the clip's positions "
+          f"(mean; {np.percentile(err, 95):.2f} cm at the 95th percentile)")
+    rigged.skeleton = skel
+    return rigged
 
 
 def _features(args) -> None:
@@ -67,7 +86,8 @@ def _prepare(args) -> None:
 
 
 def register(sub) -> None:
-    c = sub.add_parser("convert", help="convert a motion file (BVH, melody JSON, .npz) to .npz or .bvh")
+    c = sub.add_parser("convert", help="convert a motion file (BVH, melody JSON, .npz) to .npz, .json or .bvh (a "
+                       "points skeleton's clip on its BVH rig)")
     c.add_argument("input")
     c.add_argument("-o", "--output", required=True)
     c.add_argument("--skeleton")

@@ -22,6 +22,7 @@ KEYDANCE = REPO / ".venv" / "bin" / "keydance"
 CYPRUS_CK = REPO / "checkpoints" / "cyprus.pt"
 MELODY_CK = REPO / "checkpoints" / "melody.pt"
 CLIP = REPO.parent / "shared" / "data" / "cyprus" / "authors-23joint" / "Andria_Afraid_v1.bvh"
+MELODY_CLIP = REPO.parent / "shared" / "data" / "melody" / "DANCE_C_2"
 
 KEYS = (1, 61, 161)  # 60 and 100 frames apart
 
@@ -51,13 +52,13 @@ def _fill_module():
     return fill
 
 
-def _import_clip(keys=KEYS):
-    """Andria_Afraid_v1 through Blender's importer, every F-curve cut down to keys on ``keys``."""
+def _import_clip(keys=KEYS, clip=CLIP):
+    """A BVH (Andria_Afraid_v1) through Blender's importer, every F-curve cut down to keys on ``keys``."""
     for o in list(bpy.data.objects):
         bpy.data.objects.remove(o)
     for a in list(bpy.data.actions):
         bpy.data.actions.remove(a)
-    bpy.ops.import_anim.bvh(filepath=str(CLIP))
+    bpy.ops.import_anim.bvh(filepath=str(clip))
     obj = bpy.context.view_layer.objects.active
     scene = bpy.context.scene
     scene.frame_start, scene.frame_end = 1, 250
@@ -93,30 +94,40 @@ def _settings(checkpoint=CYPRUS_CK):
     s.foot_lock = False
     s.variants = 1
     s.scale_to_cm = 1.0
+    s.part_scales = (1.0,) * 5
+    s.bone_map = ""
     return s
 
 
-def test_fill_between_keys_matches_the_cli(addon, tmp_path):
-    fill = _fill_module()
-    obj = _import_clip()
-    _settings()
-    frames = list(range(KEYS[0], KEYS[-1] + 1))
-    before = _heads(obj, frames)  # Blender's own interpolation of the three keys
-
-    # The same request through the CLI, on the file the add-on exports.
-    bvh, npz = tmp_path / "keys.bvh", tmp_path / "cli.npz"
-    fill.export_y_up(bpy.context, obj, str(bvh), KEYS[0], KEYS[-1], 1.0)
-    cli = subprocess.run([str(KEYDANCE), "synthesize", "--checkpoint", str(CYPRUS_CK),
-                          "--keyframes", *[f"{bvh}@{k - KEYS[0]}" for k in KEYS],
-                          "--lengths", "60", "100", "--trajectory", "clip", "--velocity-scale", "1.0",
-                          "--out", str(npz)], check=False, capture_output=True, text=True, timeout=600)
+def _keydance(*args, timeout=600):
+    cli = subprocess.run([str(KEYDANCE), *map(str, args)], check=False, capture_output=True, text=True,
+                         timeout=timeout)
     assert cli.returncode == 0, cli.stderr
-    ref = np.load(npz)
-    assert ref["positions"].shape[0] == len(frames)
+    return cli
 
-    bpy.context.view_layer.objects.active = obj
-    assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
-    assert bpy.context.view_layer.objects.active == obj
+
+def _cli_reference(obj, tmp_path, checkpoint=CYPRUS_CK, extra=(), bvh_out=False) -> dict:
+    """The request through the CLI on the file the add-on exports (before any renaming): keydance's
+    positions (joints, (T, J, 3) cm). With bvh_out, its .bvh output read back by keydance (a points
+    skeleton's dance on its rig, which is what the add-on imports) instead of its positions."""
+    bvh = tmp_path / "keys.bvh"
+    _fill_module().export_y_up(bpy.context, obj, str(bvh), KEYS[0], KEYS[-1], 1.0)
+    out = tmp_path / ("cli.bvh" if bvh_out else "cli.npz")
+    _keydance("synthesize", "--checkpoint", checkpoint, "--keyframes", *[f"{bvh}@{k - KEYS[0]}" for k in KEYS],
+              "--lengths", "60", "100", "--velocity-scale", "1.0", *extra, "--out", out)
+    if bvh_out:
+        _keydance("convert", out, "-o", tmp_path / "cli-back.npz")
+        out = tmp_path / "cli-back.npz"
+    with np.load(out) as z:
+        return {"joints": z["joints"].tolist(), "positions": z["positions"]}
+
+
+def _check_fill(obj, ref: dict, before: np.ndarray, names: dict | None = None, cli_bound: float = 1.0) -> str:
+    """After a fill of KEYS: the user's keys unchanged, a key on every frame between, the poses
+    keydance's (ref; armature bone names[joint] for each of its joints) and not Blender's
+    interpolation (before). Returns the measured numbers in a line."""
+    fill = _fill_module()
+    frames = list(range(KEYS[0], KEYS[-1] + 1))
     after = _heads(obj, frames)
 
     # The user's keys: the same poses, and the same keys.
@@ -131,18 +142,125 @@ def test_fill_between_keys_matches_the_cli(addon, tmp_path):
 
     # The CLI's poses, in keydance's world (Y up): armature space turned by the add-on's matrix.
     m = np.array(fill.y_up_matrix())[:3, :3]
-    names = [pb.name for pb in obj.pose.bones]
-    order = [names.index(j) for j in ref["joints"]]
+    bones = [pb.name for pb in obj.pose.bones]
+    order = [bones.index((names or {}).get(j, j)) for j in ref["joints"]]
     world = after[:, order] @ m.T
+    assert world.shape == ref["positions"].shape
     per_joint = np.linalg.norm(world - ref["positions"], axis=-1)
     inner = slice(1, -1)
-    assert per_joint[inner].mean() < 1.0, per_joint[inner].mean()
+    assert per_joint[inner].mean() < cli_bound, per_joint[inner].mean()
 
     # The model ran: far from Blender's interpolation of the same keys.
     moved = np.linalg.norm(after - before, axis=-1)
     assert moved.mean() > 5.0, moved.mean()
-    print(f"keys {key_err.max():.4f} cm max; add-on vs CLI {per_joint[inner].mean():.4f} cm mean, "
-          f"{per_joint.max():.4f} max; vs Blender interpolation {moved.mean():.2f} cm mean")
+    return (f"keys {key_err.max():.4f} cm max; add-on vs CLI {per_joint[inner].mean():.4f} cm mean, "
+            f"{per_joint.max():.4f} max; vs Blender interpolation {moved.mean():.2f} cm mean")
+
+
+def test_fill_between_keys_matches_the_cli(addon, tmp_path):
+    obj = _import_clip()
+    _settings()
+    frames = list(range(KEYS[0], KEYS[-1] + 1))
+    before = _heads(obj, frames)  # Blender's own interpolation of the three keys
+    ref = _cli_reference(obj, tmp_path, extra=("--trajectory", "clip"))
+
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
+    assert bpy.context.view_layer.objects.active == obj
+    print(_check_fill(obj, ref, before))
+
+
+def test_undo_restores_the_action(addon):
+    """Blender's undo after a fill gives the action back as it was (keys and values)."""
+    obj = _import_clip(keys=(1, 41, 81))
+    _settings()
+    name, before = obj.name, _snapshot(obj)
+    bpy.ops.ed.undo_push(message="before keydance")
+    assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
+    # In Blender's UI an operator with bl_options UNDO pushes its undo step when it finishes;
+    # called from Python in background mode it does not, so the test pushes it.
+    from keydance_blender import KEYDANCE_OT_fill
+
+    assert 'UNDO' in KEYDANCE_OT_fill.bl_options
+    bpy.ops.ed.undo_push(message="Fill between keys")
+    filled = _snapshot(bpy.data.objects[name])
+    assert filled != before and len(next(iter(filled.values()))) == 81
+    bpy.ops.ed.undo()
+    assert _snapshot(bpy.data.objects[name]) == before  # undo reloads the data: look the object up again
+
+
+def test_melody_through_its_bvh_rig(addon, tmp_path):
+    """A melody clip (a points skeleton) as `keydance convert` writes it on its BVH rig, filled with
+    the shipped melody checkpoint: the add-on's poses are the CLI's .bvh output."""
+    clip = tmp_path / "melody.bvh"
+    _keydance("convert", MELODY_CLIP, "-o", clip)
+    obj = _import_clip(clip=clip)
+    _settings(checkpoint=MELODY_CK)
+    before = _heads(obj, range(KEYS[0], KEYS[-1] + 1))
+    ref = _cli_reference(obj, tmp_path, MELODY_CK, extra=("--trajectory", "clip"), bvh_out=True)
+    assert len(ref["joints"]) == 30 and len(obj.pose.bones) == 30  # 21 markers + 9 branch joints
+    assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
+    print("melody:", _check_fill(obj, ref, before))
+
+
+def _rename_bones(obj, prefix: str) -> dict:
+    """Rename every bone (Blender renames the action's paths with it); {old: new}."""
+    names = {b.name: prefix + b.name for b in obj.data.bones}
+    for b in list(obj.data.bones):
+        b.name = names[b.name]
+    return names
+
+
+def test_bone_map_fills_a_renamed_armature(addon, tmp_path):
+    """The cyprus armature with every bone renamed, and a TOML of checkpoint joint = "bone" pairs:
+    the same fill as the armature with keydance's names. Without the map keydance names the
+    missing joints and the add-on points to the map."""
+    obj = _import_clip()
+    s = _settings()
+    before = _heads(obj, range(KEYS[0], KEYS[-1] + 1))
+    ref = _cli_reference(obj, tmp_path, extra=("--trajectory", "clip"))
+    names = _rename_bones(obj, "rig:")
+    _cancelled_unchanged("missing joint.*bone map")
+    mapping = tmp_path / "bones.toml"
+    mapping.write_text("# keydance joint = armature bone\n[bones]\n"
+                       + "".join(f'{ours} = "{theirs}"\n' for ours, theirs in names.items()))
+    s.bone_map = str(mapping)
+    assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
+    assert all(b.name.startswith("rig:") for b in obj.data.bones)  # the user's names stay
+    print("renamed:", _check_fill(obj, ref, before, names=names))
+
+
+def test_bad_bone_maps(addon, tmp_path):
+    obj = _import_clip()
+    s = _settings()
+    cases = {"no-such-bone.toml": ('Hips = "Pelvis"\n', "has no bone named Pelvis"),
+             "not-toml.toml": ("Hips = Pelvis\n", "not TOML"),
+             "twice.toml": ('Hips = "Spine"\nChest = "Spine"\n', "'Spine' is mapped to more than one"),
+             "clash.toml": ('Hips = "Spine"\n', "two bones would be named 'Hips'"),
+             "number.toml": ("Hips = 3\n", "must be a bone name in quotes")}
+    for name, (text, message) in cases.items():
+        (tmp_path / name).write_text(text)
+        s.bone_map = str(tmp_path / name)
+        _cancelled_unchanged(message)
+        with pytest.raises(_fill_module().FillError, match=message):
+            _fill_module().load_bone_map(s.bone_map, obj)
+    s.bone_map = str(tmp_path / "missing.toml")
+    _cancelled_unchanged("bone map .*missing.toml")
+
+
+def test_jump_and_part_scales_reach_keydance(addon, tmp_path):
+    """The panel's jump trajectory and part scales are keydance's --trajectory and --part-scale."""
+    obj = _import_clip()
+    s = _settings()
+    s.trajectory, s.jump_height = 'jump', 40.0
+    s.part_scales = (1.0, 1.5, 1.0, 1.0, 0.75)
+    before = _heads(obj, range(KEYS[0], KEYS[-1] + 1))
+    ref = _cli_reference(obj, tmp_path, extra=("--trajectory", "spline+jump:40",
+                                               "--part-scale", "left_arm=1.5,right_leg=0.75"))
+    assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
+    print("jump:", _check_fill(obj, ref, before))
+    req = _fill_module().Request(executable="", checkpoint="", trajectory="arc", arc_radius=-120)
+    assert req.trajectory_spec() == "arc:-120" and req.part_scale_spec() == ""
 
 
 def _cancelled_unchanged(message: str):
