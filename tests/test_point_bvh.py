@@ -101,7 +101,7 @@ def test_melody_dance_to_bvh_read_back_by_two_readers(checkpoint, clip, tmp_path
     skel = r.skeleton
     keys = clip.select(skel.joints)[FRAMES]
     np.testing.assert_array_equal(r.positions[r.key_frames], keys)  # positions stay the network's
-    out = r.save(tmp_path / "dance.bvh")
+    out = r.save(tmp_path / "dance.bvh", rigid_bones=True)
     motion = load_motion(out)
     ours = motion.select(skel.joints)
     theirs = world_positions_bvhio(out, skel.joints)
@@ -122,6 +122,24 @@ def test_melody_dance_to_bvh_read_back_by_two_readers(checkpoint, clip, tmp_path
     _assert_rest_pose(motion, skel, keys[0])  # the first keyframe is the rest pose
 
 
+def test_melody_dance_bvh_is_exact_by_default(checkpoint, clip, tmp_path):
+    """Without rigid_bones every joint has position channels: both readers give back the generated
+    positions (the file's 6 decimals), the keyframes exactly; the OFFSETs are still the rig's."""
+    from keydance.io import load_motion
+    from keydance.synthesis.pipeline import synthesize
+
+    r = synthesize(checkpoint, [(clip, f) for f in FRAMES], [30, 40])
+    skel = r.skeleton
+    out = r.save(tmp_path / "dance.bvh")
+    motion = load_motion(out)
+    assert motion.has_position_channels.all()
+    for name, back in (("keydance", motion.select(skel.joints)), ("bvhio", world_positions_bvhio(out, skel.joints))):
+        err = np.linalg.norm(back - r.positions, axis=-1)
+        print(f"melody dance .bvh (stretching bones) read by {name}: {err.mean():.6f} cm mean, {err.max():.6f} max")
+        assert err.max() < 1e-3
+    _assert_rest_pose(motion, skel, clip.select(skel.joints)[FRAMES[0]])
+
+
 def test_cli_synthesize_writes_a_melody_bvh(checkpoint, clip, tmp_path):
     from keydance.io import load_motion
 
@@ -133,8 +151,8 @@ def test_cli_synthesize_writes_a_melody_bvh(checkpoint, clip, tmp_path):
     for f in (out, tmp_path / "dance-v1.bvh"):
         back = load_motion(f).select(clip.skeleton.joints)
         err = _mean_cm(back[[0, 20]], keys)
-        print(f"{f.name}: keyframes {err:.3f} cm (mean per joint)")
-        assert back.shape == (21, 21, 3) and err < 1.5
+        print(f"{f.name}: keyframes {err:.5f} cm (mean per joint)")
+        assert back.shape == (21, 21, 3) and err < 1e-3
 
 
 def test_demo_writes_a_melody_bvh(checkpoint, tmp_path):
@@ -152,25 +170,29 @@ def test_demo_writes_a_melody_bvh(checkpoint, tmp_path):
     key = _mean_cm(back[key_frames], exact[key_frames])
     print(f"demo.bvh: {err:.3f} cm per joint from demo.npz, keyframes {key:.3f} cm; its bones differ from its "
           f"clip's medians by {noise:.3f} cm")
-    assert back.shape == exact.shape and err < NOISE_RATIO * noise and key < 1.5
+    assert back.shape == exact.shape and err < 1e-3 and key < 1e-3  # position channels: exact
 
 
 def test_cli_convert_writes_a_melody_clip_as_bvh(clip, tmp_path):
     """`keydance convert` of a melody clip to .bvh: the clip on its rig, read back by both readers
-    within the clip's bone-length noise."""
+    exactly (position channels), or with --rigid-bones within the clip's bone-length noise."""
     from keydance.io import load_motion
 
-    out = tmp_path / "clip.bvh"
-    p = run_cli("convert", CLIP, "-o", out)
-    assert p.returncode == 0, p.stderr
-    assert "BVH rig of points skeleton 'melody'" in p.stdout
     skel = clip.skeleton
     pos = clip.select(skel.joints)
-    back = load_motion(out)
-    assert back.has_rotations and back.skeleton is not None and back.skeleton.name == "melody"
-    ours = back.select(skel.joints)
-    theirs = world_positions_bvhio(out, skel.joints)
-    assert np.abs(ours - theirs).max() < 1e-3
-    err = _mean_cm(ours, pos)
-    print(f"convert {CLIP.name} -> .bvh: {err:.3f} cm per joint from the clip")
-    assert err < NOISE_RATIO * _bone_noise(pos, skel) and err < 1.5  # 1.20 cm measured
+    for rigid in (False, True):
+        out = tmp_path / f"clip-{rigid}.bvh"
+        p = run_cli("convert", CLIP, "-o", out, *(["--rigid-bones"] if rigid else []))
+        assert p.returncode == 0, p.stderr
+        assert "BVH rig of points skeleton 'melody'" in p.stdout
+        back = load_motion(out)
+        assert back.has_rotations and back.skeleton is not None and back.skeleton.name == "melody"
+        ours = back.select(skel.joints)
+        theirs = world_positions_bvhio(out, skel.joints)
+        assert np.abs(ours - theirs).max() < 1e-3
+        err = _mean_cm(ours, pos)
+        print(f"convert {CLIP.name} -> .bvh ({'rigid' if rigid else 'stretching'} bones): {err:.5f} cm per joint")
+        if rigid:
+            assert err < NOISE_RATIO * _bone_noise(pos, skel) and err < 1.5  # 1.195 cm measured
+        else:
+            assert err < 1e-3

@@ -237,9 +237,13 @@ def import_poses(context, path: str, obj, first: int, last: int, scale_to_cm: fl
             poses[f] = {}
             for b in obj.data.bones:
                 ip = imp.pose.bones[src[b.name]]
-                # the joint's rigid motion from rest, independent of the importer's bone rolls
+                # the joint's rigid motion from rest, independent of the importer's bone rolls,
+                # with the joint where keydance put it (its location keys, where the bone has them,
+                # follow a points rig's stretching bones; rotations do not depend on it)
                 delta = ip.matrix @ imp.data.bones[src[b.name]].matrix_local.inverted()
-                poses[f][b.name] = delta @ b.matrix_local
+                pose = delta @ b.matrix_local
+                pose.translation = ip.matrix.translation
+                poses[f][b.name] = pose
         return poses
     finally:
         for o in new:

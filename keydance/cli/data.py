@@ -13,23 +13,24 @@ def _convert(args) -> None:
 
     motion = load_motion(args.input, skeleton=args.skeleton, drop_joints=args.drop_joints)
     if Path(args.output).suffix.lower() == ".bvh" and not motion.has_rotations and motion.skeleton is not None:
-        motion = _points_to_rig(motion)
+        motion = _points_to_rig(motion, rigid=args.rigid_bones)
     save_motion(motion, args.output, inputs=[args.input])
 
 
-def _points_to_rig(motion):
+def _points_to_rig(motion, rigid: bool = False):
     """A points skeleton's clip (melody) on its BVH rig: the clip's median bones, its first frame as
-    the rest pose, rotations by IK (keydance.synthesis.rig; docs/point-bvh.md)."""
+    the rest pose, rotations by IK, and (unless rigid) position channels that put every joint on
+    its point (keydance.synthesis.rig; docs/point-bvh.md)."""
     import numpy as np
 
     from keydance.synthesis.rig import PointsRig
 
     skel = motion.skeleton
     positions = motion.select(skel.joints)
-    rigged = PointsRig.from_clip(skel, positions, motion.fps).solve(positions)
+    rigged = PointsRig.from_clip(skel, positions, motion.fps).solve(positions, rigid=rigid)
     err = np.linalg.norm(rigged.select(skel.joints) - positions, axis=-1)
-    print(f"BVH rig of points skeleton {skel.name!r}: joints {err.mean():.2f} cm from the clip's positions "
-          f"(mean; {np.percentile(err, 95):.2f} cm at the 95th percentile)")
+    print(f"BVH rig of points skeleton {skel.name!r} ({'rigid' if rigid else 'stretching'} bones): joints "
+          f"{err.mean():.4f} cm from the clip's positions (mean; {err.max():.4f} cm at most)")
     rigged.skeleton = skel
     return rigged
 
@@ -92,6 +93,8 @@ def register(sub) -> None:
     c.add_argument("-o", "--output", required=True)
     c.add_argument("--skeleton")
     c.add_argument("--drop-joints", metavar="REGEX", help="remove joints whose names match")
+    c.add_argument("--rigid-bones", action="store_true",
+                   help="a points skeleton's .bvh on fixed bones, without per-joint position channels")
     c.set_defaults(func=_convert)
 
     f = sub.add_parser("features", help="per-frame features of a clip to .npz")

@@ -72,7 +72,7 @@ def _synthesize(args) -> None:
                             foot_lock=args.foot_lock, variants=args.variants, seed=args.seed, device=args.device,
                             follow=not args.no_follow)
     for k, out in enumerate(outs):
-        result.save(out, variant=k, inputs=inputs)
+        result.save(out, variant=k, inputs=inputs, rigid_bones=args.rigid_bones)
         print(f"wrote {out}")
     for p in write_previews(result, gif=args.gif, mp4=args.mp4, html=args.html, plots=args.plots):
         print(f"wrote {p}")
@@ -115,6 +115,9 @@ def register(sub) -> None:
                    help="K candidates (perturbed controls); candidate k>0 is written to OUT-vK")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, metavar="OUT", help="OUT.bvh, OUT.npz or OUT.json")
+    s.add_argument("--rigid-bones", action="store_true",
+                   help="a points skeleton's .bvh (melody) on fixed bones, without the position channels "
+                        "that put each joint exactly on its point (docs/point-bvh.md)")
     s.add_argument("--gif", metavar="FILE")
     s.add_argument("--mp4", metavar="FILE")
     s.add_argument("--html", metavar="FILE", help="a self-contained viewer page")

@@ -68,9 +68,10 @@ def check_output(path: str | os.PathLike, skeleton: Skeleton, inputs: Sequence =
     return path
 
 
-def save_candidate(result, cand, path: str | os.PathLike, inputs: Sequence = ()) -> Path:
+def save_candidate(result, cand, path: str | os.PathLike, inputs: Sequence = (), rigid_bones: bool = False) -> Path:
     """Write candidate ``cand`` of synthesis ``result`` (a ``pipeline.Synthesis``): .bvh, .npz (the
-    ``convert`` layout plus key_frames, trajectory, target_factors, generated_factors) or .json."""
+    ``convert`` layout plus key_frames, trajectory, target_factors, generated_factors) or .json.
+    rigid_bones: a points skeleton's .bvh on fixed bones (see ``bvh_motion``)."""
     import json
 
     path = check_output(path, result.skeleton, inputs)
@@ -81,7 +82,7 @@ def save_candidate(result, cand, path: str | os.PathLike, inputs: Sequence = ())
     if suffix == ".bvh":
         from keydance.io import bvh
 
-        bvh.save(bvh_motion(result, cand), path)
+        bvh.save(bvh_motion(result, cand, rigid_bones), path)
     elif suffix == ".npz":
         from keydance.io import npz
 
@@ -98,18 +99,21 @@ def save_candidate(result, cand, path: str | os.PathLike, inputs: Sequence = ())
     return path
 
 
-def bvh_motion(result, cand) -> Motion:
+def bvh_motion(result, cand, rigid_bones: bool = False) -> Motion:
     """The rotation Motion a .bvh of candidate ``cand`` holds: its own on a rotation skeleton; on a
     points skeleton its positions solved on ``PointsRig.from_keyframes`` (the first keyframe's
-    pose and its clip's median bones; the BVH's joints then differ from the positions by about
-    the positions' bone-length differences from those, see docs/point-bvh.md)."""
+    pose and its clip's median bones), with position channels that put every joint on its point
+    (``PointsRig.stretch``), or with rigid_bones on those fixed bones alone (the joints then
+    differ from the positions by about the positions' bone-length differences from those, see
+    docs/point-bvh.md)."""
     if cand.motion.has_rotations:
         return cand.motion
     skel = result.skeleton
-    m = PointsRig.from_keyframes(result.keyframes, skel, result.fps).solve(cand.positions)
+    m = PointsRig.from_keyframes(result.keyframes, skel, result.fps).solve(cand.positions, rigid=rigid_bones)
     err = np.linalg.norm(m.select(skel.joints) - cand.positions, axis=-1)
-    log.info("BVH rig of points skeleton %r: joints %.2f cm (mean) from the generated positions, keyframes %.2f cm",
-             skel.name, err.mean(), err[result.key_frames].mean())
+    log.info("BVH rig of points skeleton %r (%s bones): joints %.4f cm (mean) from the generated positions, "
+             "keyframes %.4f cm", skel.name, "rigid" if rigid_bones else "stretching", err.mean(),
+             err[result.key_frames].mean())
     return m
 
 

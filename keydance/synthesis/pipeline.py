@@ -105,11 +105,13 @@ class Synthesis:
     def num_frames(self) -> int:
         return len(self.positions)
 
-    def save(self, path: str | os.PathLike, variant: int = 0, inputs: Sequence = ()) -> Path:
-        """Write one candidate: .bvh (a points skeleton's on the rig of ``keydance.synthesis.rig``),
-        .npz (the ``convert`` layout plus key_frames, trajectory, target_factors, generated_factors)
-        or .json (positions)."""
-        return save_candidate(self, self.candidates[variant], path, inputs)
+    def save(self, path: str | os.PathLike, variant: int = 0, inputs: Sequence = (),
+             rigid_bones: bool = False) -> Path:
+        """Write one candidate: .bvh (a points skeleton's on the rig of ``keydance.synthesis.rig``,
+        exact through position channels, or on fixed bones with ``rigid_bones``), .npz (the
+        ``convert`` layout plus key_frames, trajectory, target_factors, generated_factors) or
+        .json (positions)."""
+        return save_candidate(self, self.candidates[variant], path, inputs, rigid_bones)
 
 
 # ----------------------------------------------------------------------------- the steps

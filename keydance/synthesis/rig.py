@@ -21,13 +21,14 @@ rotations that reproduces marker positions, for ``.bvh`` output (docs/point-bvh.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
 
 from keydance.errors import KeydanceError
 from keydance.kinematics import median_bone_lengths
-from keydance.motion import Motion
+from keydance.motion import Motion, forward_kinematics
 from keydance.skeleton import Skeleton
 from keydance.synthesis.ik import RotationRig, kabsch, minimal_rotation
 
@@ -114,9 +115,25 @@ class PointsRig(RotationRig):
             R = np.broadcast_to(np.eye(3), (T, 3, 3))
         return np.broadcast_to(R[:, None], (T, J, 3, 3))
 
-    def solve(self, positions: np.ndarray, reference: np.ndarray | None = None) -> Motion:
-        """As ``RotationRig.solve``; the twist reference defaults to ``torso_rotations``."""
-        return super().solve(positions, self.torso_rotations(positions) if reference is None else reference)
+    def solve(self, positions: np.ndarray, reference: np.ndarray | None = None, rigid: bool = True) -> Motion:
+        """As ``RotationRig.solve``; the twist reference defaults to ``torso_rotations``. With
+        ``rigid=False``, every joint also gets position channels (``stretch``)."""
+        m = super().solve(positions, self.torso_rotations(positions) if reference is None else reference)
+        return m if rigid else self.stretch(m, positions)
+
+    def stretch(self, motion: Motion, positions: np.ndarray) -> Motion:
+        """``motion`` (this rig's solve of ``positions``) with a position channel on every joint,
+        set so that each joint sits exactly on its point: the bones keep their solved rotations and
+        take, frame by frame, the lengths the positions have (markers' bones change length by 1
+        to 5 cm; a rigid rig cannot follow that). The OFFSETs stay the rig's rest pose."""
+        pos = np.asarray(positions, float)[:, self.order]  # a branch joint's point is its parent's
+        _, grot = forward_kinematics(motion.rotations, motion.translations, motion.parents)
+        tr = motion.translations.copy()
+        for j, p in enumerate(motion.parents):
+            if p >= 0:  # the bone in its parent's frame: R_p^T (x_j - x_p)
+                tr[:, j] = np.einsum("tji,tj->ti", grot[:, p], pos[:, j] - pos[:, p])
+        return dataclasses.replace(motion, translations=tr, _positions=None,
+                                   has_position_channels=np.ones(len(motion.joints), bool))
 
 
 def _rest_bone(skeleton: Skeleton, rest_pose: np.ndarray, lengths: dict[int, float], j: int) -> np.ndarray:
