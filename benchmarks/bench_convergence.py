@@ -1,23 +1,25 @@
 """Time to quality: the shipped model's training recipe against the fast one, on this machine.
 
 Both runs train the same `cpu` preset network (topology and widths unchanged) on the same
-prepared data with the same seed, one thread each, side by side on the two cores (so each sees
-the same machine; ``--sequential`` runs them one after the other instead). The baseline is the
-recipe the shipped `melody.pt` was trained with (``configs/melody-prior.json``: the full length
-curriculum of 66 epochs of 16 batches of 64, constant lr 1e-3, validation after every epoch)
-on the plain step (``--reference-step``). The new recipe (``configs/melody-fast.json``) is the
-same curriculum with L_vfac measured in cm/frame (``loss.vfac_unit = 1``), the fast step
-compiled (``train.compile``), validation every 48 steps, and after the curriculum a cosine
-decay of the learning rate at the last lengths up to step 3,000 (the shipped model's long run).
+prepared data with the same seed. The baseline is the recipe the first shipped `melody.pt` was
+trained with (``configs/melody-prior.json``: the full length curriculum of 66 epochs of 16
+batches of 64, constant lr 1e-3, validation after every epoch) on the plain step
+(``--reference-step``), one process of one thread. The new recipe (``configs/melody-fast-ddp.json``,
+the shipped model's long run): the same curriculum and effective batch of 64, as 2 processes of
+32 under DDP (``--new-procs 2``, one thread each: both cores), the fast step, L_vfac in 3
+cm/frame (``loss.vfac_unit``), validation every 48 steps, and after the curriculum a cosine decay
+of the learning rate at the last lengths up to step 3,000. With more than one new process the
+runs go one after the other, each alone on the machine; ``--new-procs 1`` runs both side by
+side, one core each (``--sequential`` for one after the other).
+
 The target is the baseline's validation LRP at N = 50 after its last step (1,056); the time of
-each run is the training wall clock (compilation and validation included) at its first
-validation at or below the target. The new run is stopped there; ``keydance train --resume
---out OUT/new`` continues it.
+each run is the training wall clock (validation included) at its first validation at or below
+the target. The new run is stopped there; ``keydance train --resume --out OUT/new`` continues it.
 
     .venv/bin/python benchmarks/bench_convergence.py [--data ../shared/data/melody] [--out runs/convergence]
 
 Prints both curves (step, seconds, validation LRP at N = 50) and the two times with their ratio;
-writes OUT/convergence.png. About 40 minutes on a 2-core CPU.
+writes OUT/convergence.png. About an hour on a 2-core CPU.
 """
 
 from __future__ import annotations
@@ -58,8 +60,8 @@ def launch(name: str, config: str, extra: list[str], cache: Path, out: Path, see
     cmd = [*start, "train", "--preset", "cpu", "--config", config, "--data", str(cache),
            "--out", str(out / name), "--threads", "1", "--seed", str(seed), "--quiet", *extra]
     print(f"{name}: {' '.join(cmd[1:])}", flush=True)
-    log = open(out / f"{name}.log", "w")
-    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+    with open(out / f"{name}.log", "w") as log:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
 
 
 def plot(runs: dict, target: float, path: Path) -> None:
@@ -84,18 +86,22 @@ def main() -> int:
     ap.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "melody"))
     ap.add_argument("--out", default=str(REPO / "runs" / "convergence"))
     ap.add_argument("--baseline-config", default=str(REPO / "configs" / "melody-prior.json"))
-    ap.add_argument("--config", default=str(REPO / "configs" / "melody-fast.json"), help="the new recipe")
+    ap.add_argument("--config", default=str(REPO / "configs" / "melody-fast-ddp.json"), help="the new recipe")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--sequential", action="store_true", help="one run after the other, not side by side")
-    ap.add_argument("--new-procs", type=int, default=1,
-                    help="processes of the new run (DDP over the cores; needs --sequential and a config "
-                         "whose train.batch_size is the per-process share)")
+    ap.add_argument("--sequential", action="store_true",
+                    help="one run after the other, not side by side (implied by --new-procs > 1)")
+    ap.add_argument("--new-procs", type=int, default=2,
+                    help="processes of the new run, one thread each (DDP over the cores, after the baseline; "
+                         "the config's train.batch_size is the per-process share); 1 = side by side")
     args = ap.parse_args()
+    args.sequential = args.sequential or args.new_procs > 1
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
         sys.exit(f"bench_convergence: {out} is not empty; choose a new --out")
     out.mkdir(parents=True, exist_ok=True)
     print(f"machine: {platform.machine()} {os.cpu_count()} cores, python {platform.python_version()}")
+    print(f"baseline: one process of one thread; new: {args.new_procs} process(es) of one thread; "
+          f"{'one after the other, each alone on the machine' if args.sequential else 'side by side'}")
     cache = out / "cache"
     subprocess.run([sys.executable, "-m", "keydance", "prepare", args.data, "-o", str(cache), "--quiet"],
                    check=True, cwd=REPO)
@@ -103,8 +109,6 @@ def main() -> int:
     base_proc = launch("baseline", *arms["baseline"], cache, out, args.seed)
     if args.sequential and base_proc.wait():
         sys.exit(f"bench_convergence: the baseline run failed; see {out / 'baseline.log'}")
-    if args.new_procs > 1 and not args.sequential:
-        sys.exit("bench_convergence: --new-procs needs --sequential (the cores are the new run's)")
     new_proc = launch("new", *arms["new"], cache, out, args.seed, procs=args.new_procs)
     # The new recipe may train on past the target (its step budget is the long run's): it is
     # stopped once the baseline has set the target and the new run has reached it, or once it

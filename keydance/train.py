@@ -195,15 +195,19 @@ def restore(ck: dict | None, opt, path: Path) -> Progress:
 
 def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: bool = False,
           device: str = "cpu", progress: bool = True, skeleton: str | None = None,
-          family: ModelFamily | None = None) -> dict:
+          family: ModelFamily | None = None, no_compile: bool = False) -> dict:
     """Train (or resume) a run in ``out``; returns a summary. Under torchrun, uses DDP.
 
-    ``family`` defaults to the registry's for ``cfg``'s kind (``keydance.model.registry``)."""
+    ``family`` defaults to the registry's for ``cfg``'s kind (``keydance.model.registry``).
+    ``no_compile`` turns ``train.compile`` off, a resumed run's too (the numbers are the same to
+    float tolerance; a resumed compiled run recompiles for every new shape at first)."""
     family = family or family_of(cfg.to_dict())
     dist = setup_distributed(device)
     run, lock, ck = open_run(out, resume, dist)
     if ck is not None:
         cfg = family.config_from_dict(ck["config"])
+    if no_compile and hasattr(cfg.train, "compile"):
+        cfg.train.compile = False
     set_seed(cfg.train.seed)
     td = load_training_data(cfg.train, data, run, skeleton, dist)
     if ck is not None and ck.get("split") and ck["split"] != {c["name"]: c["split"] for c in td.index["clips"]}:

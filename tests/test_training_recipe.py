@@ -221,3 +221,21 @@ def test_resume_refuses_data_with_another_split(cache5, tmp_path, tiny_config_pa
     assert r.returncode == 0, r.stderr
     r = run_cli(*base, "--data", other, "--out", tmp_path / "run", "--resume", "--max-steps", "2")
     assert r.returncode == 2 and "split" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@needs_data
+def test_no_compile_overrides_a_resumed_runs_config(cache5, tmp_path, tiny_config_path):
+    """A run whose checkpoint asks for train.compile resumes eager with --no-compile, and its later
+    checkpoints say so (the step stays the same numbers; compiling anew costs minutes)."""
+    run = tmp_path / "run"
+    base = ("train", "--preset", "cpu", "--config", tiny_config_path, "--data", cache5, "--out", run,
+            "--quiet", "--threads", "1")
+    assert run_cli(*base, "--max-steps", "1").returncode == 0
+    last = run / "checkpoint-last.pt"
+    ck = torch.load(last, weights_only=True)
+    ck["config"]["train"]["compile"] = True
+    torch.save(ck, last)
+    r = run_cli(*base, "--max-steps", "2", "--resume", "--no-compile")
+    assert r.returncode == 0, r.stderr
+    after = load_checkpoint(last)
+    assert after["step"] == 2 and after["config"]["train"]["compile"] is False

@@ -30,7 +30,8 @@ def _train(args) -> None:
 
         cfg = build_config(args.preset, args.config, args.ablation, args.seed)
         summary = train(cfg, args.data, args.out, max_steps=args.max_steps, resume=args.resume,
-                        device=args.device, progress=not args.quiet, skeleton=args.skeleton)
+                        device=args.device, progress=not args.quiet, skeleton=args.skeleton,
+                        no_compile=args.no_compile)
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:
@@ -61,6 +62,8 @@ def register(sub) -> None:
     t.add_argument("--skeleton")
     t.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
     t.add_argument("--quiet", action="store_true")
+    t.add_argument("--no-compile", action="store_true",
+                   help="train without torch.compile even where the config (or a resumed run's) asks for it")
     t.add_argument("--reference-step", action="store_true",
                    help="the plain per-frame slicing and written-out attention (same numbers, slower; "
                         "the baseline of benchmarks/bench_convergence.py)")
