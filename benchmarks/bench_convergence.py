@@ -74,7 +74,7 @@ def plot(runs: dict, target: float, path: Path) -> None:
     for name, pts in runs.items():
         ax.plot([t / 60 for _, t, _ in pts], [v for _, _, v in pts], "o-", ms=2, label=name)
     ax.axhline(target, color="grey", ls="--", lw=1, label=f"target {target:.2f} cm")
-    ax.set_xlabel("training wall clock (min, one thread)")
+    ax.set_xlabel("training wall clock (min)")
     ax.set_ylabel("validation LRP at N = 50 (cm)")
     ax.legend()
     fig.tight_layout()
