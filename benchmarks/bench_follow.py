@@ -1,13 +1,13 @@
 """How the velocity-factor following step (keydance.synthesis.follow) trades factor accuracy against
-smoothness, on held-out melody clips with the shipped model.
+smoothness, on the shipped model's validation clips (the weights are chosen there, never on test).
 
-    python benchmarks/bench_follow.py [--checkpoint checkpoints/melody.pt] [--per-clip 24]
+    python benchmarks/bench_follow.py [--checkpoint checkpoints/melody.pt] [--per-clip 24] [--split val]
 
 For each transition length and each ``smooth`` / ``feet`` weight, prints LRP, the mean factor
 deviation g_v, AVF, the mean joint acceleration against the ground truth's, foot skating (on the
 ground truth's contact labels, as ``evaluate`` scores it, and on the motion's own labels, as
 ``synthesize`` reports it), bone-length error and the time per generated frame of the step, pooled over the first
-``--per-clip`` windows of four of the checkpoint's test clips (SPEC 7 windows).
+``--per-clip`` windows of each of the checkpoint's validation clips (``--split``; SPEC 7 windows).
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-CLIPS = ("DANCE_C_2", "DANCE_R_4", "DANCE_T_5", "DANCE_W_11")
 
 
 from keydance.synthesis.follow import FEET, ITERATIONS, LEARNING_RATE, SMOOTH  # noqa: E402
@@ -48,15 +47,18 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=LEARNING_RATE)
     ap.add_argument("--feet", type=float, nargs="+", default=[FEET])
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--split", choices=("val", "test"), default="val",
+                    help="the checkpoint's clips to measure on (choose weights on val only)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     ck = load_checkpoint(args.checkpoint)
-    test = {n for n, s in (ck.get("split") or {}).items() if s == "test"}
+    clips = sorted(n for n, s in (ck.get("split") or {}).items() if s == args.split)
+    if not clips:
+        raise SystemExit(f"bench_follow: {args.checkpoint} stores no {args.split} clips (train it with `keydance prepare`'s split)")
     net, _, skel = build_model(ck)
     print(f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {torch.get_num_threads()} threads")
-    clips = [c for c in CLIPS if c in test] or list(CLIPS)
-    print(f"checkpoint {args.checkpoint}; clips {', '.join(clips)} ({args.per_clip} windows each)")
+    print(f"checkpoint {args.checkpoint}; {args.split} clips {', '.join(clips)} ({args.per_clip} windows each)")
     acc = lambda x: np.linalg.norm(np.diff(x, 2, axis=1), axis=-1).mean()  # noqa: E731
     for N in args.lengths:
         cases = []
