@@ -146,6 +146,25 @@ def load_training_data(tc, data: list[str], run: Path, skeleton: str | None, dis
     return TrainingData(index, skel, train_clips, val_clips, sampler)
 
 
+def initial_weights(cfg, data: TrainingData) -> dict:
+    """The checkpoint of ``train.init_from`` (a fine-tune's start), refused unless its network
+    config, skeleton and train/validation/test split are the run's."""
+    from keydance.checkpoint import load_checkpoint
+
+    path = cfg.train.init_from
+    ck = load_checkpoint(path)
+    if ck["config"].get("model") != cfg.to_dict()["model"]:
+        raise KeydanceError("train.init_from: the checkpoint's network config is not the run's (same preset, "
+                            "same model options)", path)
+    if ck["skeleton"].get("name") != data.skeleton.name:
+        raise KeydanceError(f"train.init_from: the checkpoint is on skeleton {ck['skeleton'].get('name')!r}, "
+                            f"the data on {data.skeleton.name!r}", path)
+    if ck.get("split") != {c["name"]: c["split"] for c in data.index["clips"]}:
+        raise KeydanceError("train.init_from: the checkpoint's train/validation/test split is not the data's "
+                            "(a test clip could slip into training)", path)
+    return ck
+
+
 def build_network(family: ModelFamily, cfg, data: TrainingData, ck: dict | None, dist: Distributed):
     """(net, the module to call: net or its DDP wrapper): a resumed run's weights, or fresh
     weights with normalisation statistics measured on training windows."""
@@ -213,7 +232,10 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     if ck is not None and ck.get("split") and ck["split"] != {c["name"]: c["split"] for c in td.index["clips"]}:
         raise KeydanceError("--resume: the data's train/validation/test split is not the run's (prepare it "
                             "with the run's --test-fraction, --val-fraction and --seed)", run)
-    net, model = build_network(family, cfg, td, ck, dist)
+    init = None
+    if ck is None and getattr(cfg.train, "init_from", ""):
+        init = initial_weights(cfg, td)
+    net, model = build_network(family, cfg, td, ck or init, dist)
     opt = family.optimizer(net.parameters(), cfg)
     loop = TrainingLoop(family, cfg, dist, run, td, net, model, opt, restore(ck, opt, run / "checkpoint-last.pt"),
                         [str(d) for d in data])

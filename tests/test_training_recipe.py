@@ -239,3 +239,32 @@ def test_no_compile_overrides_a_resumed_runs_config(cache5, tmp_path, tiny_confi
     assert r.returncode == 0, r.stderr
     after = load_checkpoint(last)
     assert after["step"] == 2 and after["config"]["train"]["compile"] is False
+
+
+@needs_data
+def test_init_from_starts_a_fine_tune_from_the_weights(cache5, tmp_path, tiny_config_path):
+    """--init-from: the new run's step count starts at 0, its network starts from the checkpoint's
+    weights (a 0-step run writes them back unchanged), its config records where it came from; a
+    checkpoint of another split or another network is refused in one line."""
+    base = ("train", "--preset", "cpu", "--config", tiny_config_path, "--quiet", "--threads", "1")
+    assert run_cli(*base, "--data", cache5, "--out", tmp_path / "a", "--max-steps", "2", "--seed", "7").returncode == 0
+    src = tmp_path / "a" / "checkpoint-last.pt"
+    r = run_cli(*base, "--data", cache5, "--out", tmp_path / "b", "--max-steps", "1", "--init-from", src)
+    assert r.returncode == 0, r.stderr
+    a, b = load_checkpoint(src), load_checkpoint(tmp_path / "b" / "checkpoint-last.pt")
+    assert b["step"] == 1 and b["config"]["train"]["init_from"] == str(src)
+    fresh = tmp_path / "c"
+    assert run_cli(*base, "--data", cache5, "--out", fresh, "--max-steps", "1").returncode == 0
+    c = load_checkpoint(fresh / "checkpoint-last.pt")
+    # one step from the checkpoint's weights (seed 7), not from fresh ones (seed 0)
+    moved = lambda x: sum(float((x["model"][k].float() - a["model"][k].float()).abs().sum()) for k in a["model"])  # noqa: E731
+    assert moved(b) < moved(c)
+    other = tmp_path / "other-cache"
+    assert run_cli("prepare", *[MELODY / c for c in CLIPS], "-o", other, "--quiet", "--test-fraction", "0.4").returncode == 0
+    r = run_cli(*base, "--data", other, "--out", tmp_path / "d", "--max-steps", "1", "--init-from", src)
+    assert r.returncode == 2 and "split" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    wide = tmp_path / "wide.json"
+    wide.write_text(json.dumps(dict(TINY, model=dict(TINY.get("model", {}), lstm_hidden=48))))
+    r = run_cli("train", "--preset", "cpu", "--config", wide, "--quiet", "--threads", "1", "--data", cache5,
+                "--out", tmp_path / "e", "--max-steps", "1", "--init-from", src)
+    assert r.returncode == 2 and "network config" in r.stderr, r.stderr

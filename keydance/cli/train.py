@@ -29,6 +29,8 @@ def _train(args) -> None:
         from keydance.train import train
 
         cfg = build_config(args.preset, args.config, args.ablation, args.seed)
+        if args.init_from:
+            cfg.train.init_from = str(args.init_from)
         summary = train(cfg, args.data, args.out, max_steps=args.max_steps, resume=args.resume,
                         device=args.device, progress=not args.quiet, skeleton=args.skeleton,
                         no_compile=args.no_compile)
@@ -62,6 +64,9 @@ def register(sub) -> None:
     t.add_argument("--skeleton")
     t.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
     t.add_argument("--quiet", action="store_true")
+    t.add_argument("--init-from", metavar="CK",
+                   help="start from this checkpoint's weights with a fresh optimiser and step count (a fine-tune; "
+                        "same network config and split)")
     t.add_argument("--no-compile", action="store_true",
                    help="train without torch.compile even where the config (or a resumed run's) asks for it")
     t.add_argument("--reference-step", action="store_true",

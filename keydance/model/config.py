@@ -90,6 +90,9 @@ class TrainConfig:
     grad_clip: float = 1.0
     no_key_loss: bool = False
     seed: int = 0
+    # A checkpoint whose weights (and normalisation statistics) a new run starts from, with a
+    # fresh optimiser and step count: a fine-tune. Its network config and split must be the run's.
+    init_from: str = ""
 
 
 @dataclass
