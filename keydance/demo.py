@@ -51,7 +51,8 @@ def run_demo(checkpoint: str | os.PathLike | None = None, out: str | os.PathLike
         raise KeydanceError("demo output must be a folder", out)
     out.mkdir(parents=True, exist_ok=True)
     result = synthesize(ck, [(clip, 0), (clip, n), (clip, 2 * n)], [n, n])
-    # A points skeleton's BVH has fixed bone lengths (keydance.synthesis.rig): the npz keeps the exact positions.
+    # A points skeleton's data has no rotations: its BVH is on a rig (keydance.synthesis.rig), and the npz keeps
+    # the positions as the network gave them, with the controls.
     exts = [".bvh"] if skel.representation == "rotations" else [".npz", ".bvh"]
     written = [result.save(out / f"demo{ext}") for ext in exts]
     written += write_previews(result, gif=out / "demo.gif" if gif else None, html=out / "demo.html", plots=out)

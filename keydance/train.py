@@ -111,6 +111,11 @@ class TrainingData:
     val_clips: list  # the 'val' split's, never 'test'
     sampler: WindowSampler
 
+    @property
+    def split(self) -> dict[str, str]:
+        """{clip: 'train' | 'val' | 'test'}, as every checkpoint stores it."""
+        return {c["name"]: c["split"] for c in self.index["clips"]}
+
 
 def load_training_data(tc, data: list[str], run: Path, skeleton: str | None, dist: Distributed) -> TrainingData:
     """The prepared cache (rank 0 prepares it; the others are told where), split into training
@@ -159,7 +164,7 @@ def initial_weights(cfg, data: TrainingData) -> dict:
     if ck["skeleton"].get("name") != data.skeleton.name:
         raise KeydanceError(f"train.init_from: the checkpoint is on skeleton {ck['skeleton'].get('name')!r}, "
                             f"the data on {data.skeleton.name!r}", path)
-    if ck.get("split") != {c["name"]: c["split"] for c in data.index["clips"]}:
+    if ck.get("split") != data.split:
         raise KeydanceError("train.init_from: the checkpoint's train/validation/test split is not the data's "
                             "(a test clip could slip into training)", path)
     return ck
@@ -229,7 +234,7 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
         cfg.train.compile = False
     set_seed(cfg.train.seed)
     td = load_training_data(cfg.train, data, run, skeleton, dist)
-    if ck is not None and ck.get("split") and ck["split"] != {c["name"]: c["split"] for c in td.index["clips"]}:
+    if ck is not None and ck.get("split") and ck["split"] != td.split:
         raise KeydanceError("--resume: the data's train/validation/test split is not the run's (prepare it "
                             "with the run's --test-fraction, --val-fraction and --seed)", run)
     init = None
@@ -289,7 +294,7 @@ class TrainingLoop:
             "data_stats": _control_stats(index),
             "examples": _examples(self.data.train_clips, self.data.skeleton, index),
             "wall_time_s": self.wall_s(), "machine": machine(), "data": self.data_paths,
-            "split": {c["name"]: c["split"] for c in index["clips"]},
+            "split": self.data.split,
         }
 
     def wall_s(self) -> float:

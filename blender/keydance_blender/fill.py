@@ -153,9 +153,9 @@ def rename_bvh_joints(path: str, names: dict[str, str]) -> None:
         if line.startswith("MOTION"):
             break
         head = line.lstrip()
-        for kw in ("ROOT ", "JOINT "):
-            if head.startswith(kw) and head[len(kw):].strip() in names:
-                lines[i] = line[:len(line) - len(head)] + kw + names[head[len(kw):].strip()]
+        kw, _, name = head.partition(" ")
+        if kw in ("ROOT", "JOINT") and name.strip() in names:
+            lines[i] = f"{line[:len(line) - len(head)]}{kw} {names[name.strip()]}"
     with open(path, "w", encoding="utf-8") as fh:
         fh.write("\n".join(lines))
 

@@ -21,14 +21,11 @@ def _points_to_rig(motion, rigid: bool = False):
     """A points skeleton's clip (melody) on its BVH rig: the clip's median bones, its first frame as
     the rest pose, rotations by IK, and (unless rigid) position channels that put every joint on
     its point (keydance.synthesis.rig; docs/point-bvh.md)."""
-    import numpy as np
-
     from keydance.synthesis.rig import PointsRig
 
     skel = motion.skeleton
     positions = motion.select(skel.joints)
-    rigged = PointsRig.from_clip(skel, positions, motion.fps).solve(positions, rigid=rigid)
-    err = np.linalg.norm(rigged.select(skel.joints) - positions, axis=-1)
+    rigged, err = PointsRig.from_clip(skel, positions, motion.fps).fit(positions, skel.joints, rigid=rigid)
     print(f"BVH rig of points skeleton {skel.name!r} ({'rigid' if rigid else 'stretching'} bones): joints "
           f"{err.mean():.4f} cm from the clip's positions (mean; {err.max():.4f} cm at most)")
     rigged.skeleton = skel

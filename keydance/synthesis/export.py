@@ -109,8 +109,8 @@ def bvh_motion(result, cand, rigid_bones: bool = False) -> Motion:
     if cand.motion.has_rotations:
         return cand.motion
     skel = result.skeleton
-    m = PointsRig.from_keyframes(result.keyframes, skel, result.fps).solve(cand.positions, rigid=rigid_bones)
-    err = np.linalg.norm(m.select(skel.joints) - cand.positions, axis=-1)
+    m, err = PointsRig.from_keyframes(result.keyframes, skel, result.fps).fit(cand.positions, skel.joints,
+                                                                              rigid=rigid_bones)
     log.info("BVH rig of points skeleton %r (%s bones): joints %.4f cm (mean) from the generated positions, "
              "keyframes %.4f cm", skel.name, "rigid" if rigid_bones else "stretching", err.mean(),
              err[result.key_frames].mean())

@@ -9,8 +9,10 @@ rotations that reproduces marker positions, for ``.bvh`` output (docs/point-bvh.
   reach their points. BVH output therefore has more joints than the skeleton; every skeleton
   joint keeps its name.
 - Bone lengths: each bone's median over a clip (``kinematics.median_bone_lengths``; marker bones
-  change length from frame to frame, a rig's cannot). For a synthesis, the clip of the first
-  keyframe: the dancer's body, as a rotation skeleton's output gets the keyframes' bones.
+  change length from frame to frame, a rigid rig's cannot). For a synthesis, the clip of the
+  first keyframe: the dancer's body, as a rotation skeleton's output gets the keyframes' bones.
+  Unless asked for a rigid rig, ``PointsRig.stretch`` then gives every joint position channels
+  that carry each frame's own lengths, so the file reproduces the positions exactly.
 - Rest pose (the OFFSETs): a reference pose's bone directions (the first keyframe's, or the clip's
   first frame) scaled to those lengths; the root's OFFSET is zero (its position channels place
   it). Every rotation is the identity in that pose.
@@ -120,6 +122,12 @@ class PointsRig(RotationRig):
         ``rigid=False``, every joint also gets position channels (``stretch``)."""
         m = super().solve(positions, self.torso_rotations(positions) if reference is None else reference)
         return m if rigid else self.stretch(m, positions)
+
+    def fit(self, positions: np.ndarray, joints: Sequence[str], rigid: bool = True) -> tuple[Motion, np.ndarray]:
+        """``solve(positions, rigid=rigid)`` and how far its joints ``joints`` (the positions'
+        order) are from the positions: (Motion, (T, J) cm)."""
+        m = self.solve(positions, rigid=rigid)
+        return m, np.linalg.norm(m.select(joints) - np.asarray(positions, float), axis=-1)
 
     def stretch(self, motion: Motion, positions: np.ndarray) -> Motion:
         """``motion`` (this rig's solve of ``positions``) with a position channel on every joint,
