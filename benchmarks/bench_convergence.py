@@ -4,13 +4,17 @@ Both runs train the same `cpu` preset network (topology and widths unchanged) on
 prepared data with the same seed. The baseline is the recipe the first shipped `melody.pt` was
 trained with (``configs/melody-prior.json``: the full length curriculum of 66 epochs of 16
 batches of 64, constant lr 1e-3, validation after every epoch) on the plain step
-(``--reference-step``), one process of one thread. The new recipe (``configs/melody-fast-ddp.json``,
-the shipped model's long run): the same curriculum and effective batch of 64, as 2 processes of
-32 under DDP (``--new-procs 2``, one thread each: both cores), the fast step, L_vfac in 3
-cm/frame (``loss.vfac_unit``), validation every 48 steps, and after the curriculum a cosine decay
-of the learning rate at the last lengths up to step 3,000. With more than one new process the
-runs go one after the other, each alone on the machine; ``--new-procs 1`` runs both side by
-side, one core each (``--sequential`` for one after the other).
+(``--reference-step``), one process of one thread. The new recipe
+(``configs/melody-fast-compiled.json``): the same curriculum and effective batch of 64, as 2
+processes of 32 under DDP (``--new-procs 2``, one thread each: both cores), the fast step with
+its frame step compiled (``train.compile``; a fresh inductor cache, so the whole compile is
+inside the measured time), learning rate 2e-3 after 48 warm-up steps, L_vfac in 3 cm/frame
+(``loss.vfac_unit``), validation every 48 steps shared by the two processes, and after the
+curriculum a cosine decay of the learning rate at the last lengths up to step 3,000. With more
+than one new process the runs go one after the other, each alone on the machine;
+``--new-procs 1`` runs both side by side, one core each (``--sequential`` for one after the
+other). ``--config configs/melody-fast-ddp.json`` is the recipe measured at 2.49x before (eager,
+lr 1e-3, validation on rank 0 alone).
 
 The target is the baseline's validation LRP at N = 50 after its last step (1,056); the time of
 each run is the training wall clock (validation included) at its first validation at or below
@@ -60,8 +64,10 @@ def launch(name: str, config: str, extra: list[str], cache: Path, out: Path, see
     cmd = [*start, "train", "--preset", "cpu", "--config", config, "--data", str(cache),
            "--out", str(out / name), "--threads", "1", "--seed", str(seed), "--quiet", *extra]
     print(f"{name}: {' '.join(cmd[1:])}", flush=True)
+    # A fresh inductor cache: a compiled recipe pays its whole compile inside its measured time.
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(out / f"{name}-inductor-cache"), "OMP_NUM_THREADS": "1"}
     with open(out / f"{name}.log", "w") as log:  # the child keeps its own copy of the descriptor
-        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=env)
 
 
 def plot(runs: dict, target: float, path: Path) -> None:
@@ -86,7 +92,7 @@ def main() -> int:
     ap.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "melody"))
     ap.add_argument("--out", default=str(REPO / "runs" / "convergence"))
     ap.add_argument("--baseline-config", default=str(REPO / "configs" / "melody-prior.json"))
-    ap.add_argument("--config", default=str(REPO / "configs" / "melody-fast-ddp.json"), help="the new recipe")
+    ap.add_argument("--config", default=str(REPO / "configs" / "melody-fast-compiled.json"), help="the new recipe")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sequential", action="store_true",
                     help="one run after the other, not side by side (implied by --new-procs > 1)")

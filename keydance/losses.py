@@ -78,6 +78,8 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
         # frames towards the far keyframe k2; its text ("impact factor ... influence of two
         # keyframes") reads as the nearer keyframe weighing more, which is what we do.
         key = ((1 - w) * e1 + w * e2).mean()
+    if cfg.key_unit:
+        key = key * (u / cfg.key_unit) ** 2
     # --- velocity factors of the predicted motion against the given ones ---
     vfac = (((pred["vfac"] - batch["vfac"][:, 1:]) / (cfg.vfac_unit or u)) ** 2).sum(-1).mean()
     total = cfg.w_rec * rec + cfg.w_con * con + cfg.w_root * root + cfg.w_vfac * vfac

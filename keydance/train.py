@@ -272,8 +272,8 @@ class TrainingLoop:
         self.curriculum = Curriculum(tc)
         self.per_epoch = tc.batches_per_epoch or max(1, data.sampler.num_windows(
             self.curriculum.lengths(progress.epoch)[1], tc.window_stride) // (tc.batch_size * dist.world))
-        self.val_windows = (validation_windows(data.val_clips, tc.val_lengths, tc.val_stride, tc.val_max_windows)
-                            if dist.main else {})
+        # Every rank knows the windows: under DDP the ranks share the validation.
+        self.val_windows = validation_windows(data.val_clips, tc.val_lengths, tc.val_stride, tc.val_max_windows)
         self.val_features = [c.features for c in data.val_clips]
         self.t0 = self.t_rate = time.time()  # start of this process's training; of the current rate count
         self.frames_done = 0
@@ -374,11 +374,13 @@ class TrainingLoop:
             self.save()
 
     def validate(self, epoch_end: bool) -> None:
-        """Validate (rank 0, when there are validation clips), log it, save last (and best)."""
+        """Validate (when there are validation clips; every rank a share of the windows), log
+        it and save last (and best) on rank 0."""
         p = self.progress
         val = None
-        if self.dist.main and self.val_windows:
-            val = validate(self.net, self.data.skeleton, self.val_features, self.val_windows, self.dist.device)
+        if self.val_windows:
+            val = validate(self.net, self.data.skeleton, self.val_features, self.val_windows, self.dist.device,
+                           self.dist.rank, self.dist.world)
         if val is not None:
             self.log_line({"step": p.step, "epoch": p.epoch - int(epoch_end), "wall_s": round(self.wall_s(), 1),
                            "validation": {str(k): v for k, v in val.items()}})

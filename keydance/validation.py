@@ -24,13 +24,17 @@ def validation_windows(clips, lengths, stride: int, cap: int):
 
 
 @torch.no_grad()
-def validate(net, skeleton: Skeleton, features, windows: dict, device) -> dict:
+def validate(net, skeleton: Skeleton, features, windows: dict, device, rank: int = 0, world: int = 1) -> dict:
+    """LRP, AVF and ART per length (and their mean LRP). With ``world`` > 1 (DDP), every rank
+    calls this, scores every world-th window and the per-transition metrics are gathered, so the
+    ranks share the work; every rank gets the same result."""
     from keydance.metrics import aggregate, transition_metrics
 
     net.eval()
     res = {}
     for N, picks in windows.items():
         parts = []
+        picks = picks[rank::world]
         for s in range(0, len(picks), 256):
             arr = canonical(gather(features, picks[s:s + 256], N))
             b = to_torch(arr, device)
@@ -38,6 +42,12 @@ def validate(net, skeleton: Skeleton, features, windows: dict, device) -> dict:
             gt = net.to_global(b["local"], b["root"], b["facing"])  # (B, N+1, J, 3)
             p = torch.cat([gt[:, :1], pred["positions"]], 1)
             parts.append(transition_metrics(p.cpu().double().numpy(), gt.cpu().double().numpy(), skeleton))
+        if world > 1:
+            import torch.distributed as dist
+
+            gathered = [None] * world
+            dist.all_gather_object(gathered, parts)
+            parts = [q for rank_parts in gathered for q in rank_parts]
         cat = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
         agg = aggregate(cat)
         res[N] = {k: float(agg[k]) for k in ("LRP", "AVF", "ART")}

@@ -268,3 +268,43 @@ def test_init_from_starts_a_fine_tune_from_the_weights(cache5, tmp_path, tiny_co
     r = run_cli("train", "--preset", "cpu", "--config", wide, "--quiet", "--threads", "1", "--data", cache5,
                 "--out", tmp_path / "e", "--max-steps", "1", "--init-from", src)
     assert r.returncode == 2 and "network config" in r.stderr, r.stderr
+
+
+@needs_data
+def test_validation_shared_by_ranks_equals_one_process(cache5, monkeypatch):
+    """Under DDP every rank scores every world-th validation window and the per-transition
+    metrics are pooled: the same numbers as one process scoring them all."""
+    import torch.distributed as dist
+
+    from keydance.data.cache import load_clips
+    from keydance.validation import validate, validation_windows
+
+    skel = get_skeleton("melody")
+    torch.manual_seed(0)
+    net = KeydanceNet(build_config("cpu", None).model, skel)
+    clips = load_clips(cache5, split="train")[:2]
+    windows = validation_windows(clips, (10, 20), stride=40, cap=256)
+    assert all(len(p) >= 3 for p in windows.values())
+    features = [c.features for c in clips]
+    whole = validate(net, skel, features, windows, "cpu")
+    # What each of two ranks would contribute, then the gather that pools them, faked in-process.
+    shares = {}
+    for rank in (0, 1):
+        def keep(out, obj, rank=rank):
+            shares.setdefault(rank, []).append(obj)
+            out[:] = [obj, obj]
+
+        monkeypatch.setattr(dist, "all_gather_object", keep)
+        validate(net, skel, features, windows, "cpu", rank=rank, world=2)
+    calls = iter(range(len(windows)))
+
+    def pool(out, obj):
+        k = next(calls)
+        out[0], out[1] = shares[0][k], shares[1][k]
+
+    monkeypatch.setattr(dist, "all_gather_object", pool)
+    shared = validate(net, skel, features, windows, "cpu", rank=0, world=2)
+    assert shared.keys() == whole.keys()
+    for N in windows:
+        for k in ("LRP", "AVF", "ART"):
+            assert shared[N][k] == pytest.approx(whole[N][k], rel=1e-6)

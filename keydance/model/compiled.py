@@ -1,32 +1,29 @@
-"""``torch.compile`` of the parts of the recurrent step that run once per frame.
+"""``torch.compile`` of the recurrent step that runs once per frame.
 
-The frame loop itself (with its random draws for scheduled sampling) stays in Python; what is
-compiled is each per-frame module's own forward: the state and velocity encoders, the two
-controllers' decoders, the LSTM cells and the root and state decoders. Their shapes are the
-same at every frame of a run, so each compiles once (about two minutes on a 2-core CPU) and the
-fused kernels replace many small ones. Compiled methods are set on the instances, so the
-state dict, and with it the checkpoint format, is unchanged.
+The frame loop itself stays in Python, with its random draws for scheduled sampling and the
+mixing of the controls produced so far into each step's windows; what is compiled is the
+whole step between those: ``KeydanceNet._frame`` (state and velocity encoders, the two
+controllers' decoders, both LSTM cells, both decoders and the frame they give) and
+``KeydanceNet._advance`` (its global positions and velocity factors). Every input of the step is a
+contiguous (B, ...) tensor whose shape and strides do not depend on the transition length, so
+each compiles once per run (forward and backward; about a minute on a 2-core CPU, seconds with
+inductor's cache warm) and a new curriculum length or a resumed run does not recompile.
+Validation and inference run the same step eagerly. The compiled functions are set on the
+instance, so the state dict, and with it the checkpoint format, is unchanged.
+
+Measured (2-core x86_64, torch 2.13 CPU, one thread, ``cpu`` preset, batch 32, N = 60):
+1.44 s a training step eager, 1.12 to 1.13 s compiled (forward 0.53 -> 0.46 s, backward
+0.90 -> 0.65 s). Compiling the per-frame modules one by one, as this module did before, gained
+3%: the time was in the glue between the small modules, which only the whole step fuses.
 """
 
 from __future__ import annotations
 
-import torch
 from torch import nn
-
-PER_FRAME = ("state_encoder", "velocity_encoder", "lstm1", "lstm2", "root_decoder", "state_decoder")
 
 
 def compile_per_frame(net: nn.Module) -> nn.Module:
-    """Compile ``net``'s per-frame modules in place (KeydanceNet); returns ``net``."""
-    # Modules of one class share their forward's code, and dynamo keeps one cache per code
-    # object: with its default of 8 entries the later modules would silently stay eager.
-    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-    for name in PER_FRAME:
-        module = getattr(net, name, None)
-        if module is not None:
-            module.forward = torch.compile(module.forward, dynamic=False)
-    for name in ("trajectory_controller", "velocity_factor_controller"):
-        controller = getattr(net, name, None)
-        if controller is not None:
-            controller.decode = torch.compile(controller.decode, dynamic=False)
+    """Compile ``net``'s frame step in place (a KeydanceNet; other families train eagerly); returns ``net``."""
+    if hasattr(net, "compile_frame"):
+        net.compile_frame()
     return net

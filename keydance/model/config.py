@@ -55,6 +55,11 @@ class LossConfig:
     # L_vfac's unit (cm/frame); 0 = length_unit_cm. Measured in 10 cm, a factor error of 1
     # cm/frame weighs 0.01 and the network learns to ignore its velocity-factor control.
     vfac_unit: float = 0.0
+    # L_key's unit (cm); 0 = length_unit_cm. L_key holds the frames near each keyframe to that
+    # keyframe's pose, root included; real motion leaves the keyframe, so in 10 cm units the
+    # ground truth itself scores about 14 on it (weighted 2.7, against interpolation's 0.2 and a
+    # reconstruction term of about 1): the loss's minimum is far from the real motion.
+    key_unit: float = 0.0
 
 
 @dataclass

@@ -69,6 +69,7 @@ class KeydanceNet(CanonicalNet):
     # (the plain reference path; same numbers, see tests/test_train.py).
     unbind_steps = True
     stat_keys = STAT_KEYS
+    compiled_frame = None  # (frame, advance) compiled by ``compile_frame``
 
     def __init__(self, cfg: ModelConfig, skeleton: Skeleton):
         super().__init__(skeleton)
@@ -171,28 +172,51 @@ class KeydanceNet(CanonicalNet):
 
     def _per_frame(self, ctx: dict) -> dict:
         """Step i's slices of the per-transition tensors, as ``x[i]``."""
-        frames = {k: ctx.get(k) for k in ("traj_memory", "vf_memory", "pos_code")}
+        names = ("traj_memory", "vf_memory", "pos_code", "centre", "interp", "interp_facing")
+        frames = {k: ctx.get(k) for k in names}
+        if self.compiled_frame is not None:
+            # Contiguous per-frame tensors whose strides do not depend on N, so the compiled
+            # frame step is specialised once for every transition length.
+            return {k: None if v is None else v.transpose(0, 1).contiguous().unbind(0) for k, v in frames.items()}
         if self.unbind_steps:
             # One view per frame, made once: slicing [:, i] inside the loop costs, in the
             # backward, a zero-filled (B, N, ...) gradient per frame (quadratic in N).
             return {k: None if v is None else v.unbind(1) for k, v in frames.items()}
         return {k: None if v is None else _Frames(v) for k, v in frames.items()}
 
-    def _features(self, i: int, cur: dict, ctx: dict, frames: dict, hist: dict) -> torch.Tensor:
-        """LSTM 1's input at step i: state and velocity encodings, the controllers' outputs on
-        the windows mixing the trajectory / factors produced so far with the given ones."""
-        interp = ctx["interp"][:, i] if self.cfg.interp_prior else None
+    def _features(self, cur: dict, mix: torch.Tensor, vmix: torch.Tensor | None, traj_memory: torch.Tensor,
+                  vf_memory: torch.Tensor | None, centre: torch.Tensor, interp: torch.Tensor | None) -> torch.Tensor:
+        """LSTM 1's input at one step: state and velocity encodings, the controllers' outputs on
+        the windows ``mix`` / ``vmix`` (B, u, 3) / (B, u, 5) mixing the trajectory / factors
+        produced so far with the given ones; ``centre`` (B, 3) is the target root at t+1."""
         state = self._state_input(cur["local"], cur["root"], cur["facing"], cur["contacts"], interp)
         feats = [self.state_encoder(state), self.velocity_encoder((cur["vel"] / self.vel_std).flatten(-2))]
-        root, vfac = ctx["root"], ctx["vfac"]
-        mix = torch.stack([hist["root"][j] if j <= i else root[:, j] for j in ctx["idx"][i].tolist()], 1)
-        feats.append(self.trajectory_controller.decode((mix - ctx["centre"][:, i, None]) / self.traj_std,
-                                                       frames["traj_memory"][i]))
+        feats.append(self.trajectory_controller.decode((mix - centre[:, None]) / self.traj_std, traj_memory))
         if self.velocity_factor_controller is not None:
-            vmix = torch.stack([hist["vfac"][j] if j <= i else vfac[:, j] for j in ctx["vidx"][i].tolist()], 1)
-            feats.append(self.velocity_factor_controller.decode((vmix - self.vfac_mean) / self.vfac_std,
-                                                                frames["vf_memory"][i]))
+            feats.append(self.velocity_factor_controller.decode((vmix - self.vfac_mean) / self.vfac_std, vf_memory))
         return torch.cat(feats, -1)
+
+    def _frame(self, cur: dict, hc: list, target_emb: torch.Tensor, mix, vmix, traj_memory, vf_memory, pos_code,
+               centre, interp, interp_facing) -> tuple[dict, list]:
+        """One recurrent step: the frame t+1 (``next_frame`` with contacts) and the LSTM states."""
+        hc = list(hc)
+        x = self._features(cur, mix, vmix, traj_memory, vf_memory, centre, interp)
+        top = self._recur(x, target_emb, pos_code, hc)
+        # offsets from the interpolated pose (the prior) or from the current frame (SPEC 8)
+        base = {"local": interp, "root": centre, "facing": interp_facing} if self.cfg.interp_prior else cur
+        nxt = next_frame(*self._decode(top), base, self.stats(), self.state_layout)
+        nxt["contacts"] = torch.sigmoid(nxt["contact_logits"])
+        return nxt, hc
+
+    def _advance(self, nxt: dict, cur_global: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The frame's global positions (B, J, 3) and its velocity factors from ``cur_global``."""
+        nxt_global = self.to_global(nxt["local"], nxt["root"], nxt["facing"])
+        return nxt_global, self.velocity_factors(nxt_global - cur_global)
+
+    def compile_frame(self) -> None:
+        """``torch.compile`` the frame step (``_frame`` and ``_advance``) for training; the loop,
+        its random draws and the windows' mixing stay in Python (``keydance.model.compiled``)."""
+        self.compiled_frame = (torch.compile(self._frame, dynamic=False), torch.compile(self._advance, dynamic=False))
 
     def _recur(self, x: torch.Tensor, target_emb: torch.Tensor, pos_code: torch.Tensor, hc: list) -> torch.Tensor:
         """LSTM 1 (and 2) one step on; ``hc`` = [(h1, c1), (h2, c2)] is updated; returns the top output."""
@@ -229,24 +253,30 @@ class KeydanceNet(CanonicalNet):
         B, N = ctx["root"].shape[0], ctx["root"].shape[1] - 1
         zeros = ctx["root"].new_zeros(B, self.cfg.lstm_hidden)
         hc = [(zeros, zeros), (zeros, zeros)]
-        cur = {k: ctx[k][:, 0] for k in keys}
+        cur = {k: ctx[k][:, 0].contiguous() for k in keys}
         cur_global = self.to_global(cur["local"], cur["root"], cur["facing"])
         hist = {"root": [cur["root"]], "vfac": [ctx["vfac"][:, 0]]}  # the controls produced so far
         outs = {k: [] for k in ("local", "root", "facing", "contacts", "contact_logits", "vel")}
+        frame, advance = self._frame, self._advance
+        if self.compiled_frame is not None and self.training and torch.is_grad_enabled():
+            frame, advance = self.compiled_frame
+        root, vfac = ctx["root"], ctx["vfac"]
         for i in range(N):
-            top = self._recur(self._features(i, cur, ctx, frames, hist), ctx["target_emb"], frames["pos_code"][i], hc)
-            # offsets from the interpolated pose (the prior) or from the current frame (SPEC 8)
-            base = interp_base(ctx, i) if self.cfg.interp_prior else cur
-            nxt = next_frame(*self._decode(top), base, stats, self.state_layout)
-            nxt["contacts"] = torch.sigmoid(nxt["contact_logits"])
+            mix = torch.stack([hist["root"][j] if j <= i else root[:, j] for j in ctx["idx"][i].tolist()], 1)
+            vmix = None
+            if self.velocity_factor_controller is not None:
+                vmix = torch.stack([hist["vfac"][j] if j <= i else vfac[:, j] for j in ctx["vidx"][i].tolist()], 1)
+            at = {k: None if v is None else v[i] for k, v in frames.items()}
+            nxt, hc = frame(cur, hc, ctx["target_emb"], mix, vmix, at["traj_memory"], at["vf_memory"], at["pos_code"],
+                            at["centre"], at["interp"], at["interp_facing"])
             for k, seq in outs.items():
                 seq.append(nxt[k])
             nxt = {k: nxt[k] for k in keys}
             if beta > 0.0 and i + 1 < N:
                 nxt = scheduled_sampling(nxt, {k: ctx[k][:, i + 1] for k in keys}, beta, generator)
-            nxt_global = self.to_global(nxt["local"], nxt["root"], nxt["facing"])
+            nxt_global, nxt_vfac = advance(nxt, cur_global)
             hist["root"].append(nxt["root"])
-            hist["vfac"].append(self.velocity_factors(nxt_global - cur_global))
+            hist["vfac"].append(nxt_vfac)
             cur, cur_global = nxt, nxt_global
         res = {k: torch.stack(v, 1) for k, v in outs.items()}
         res["positions"] = self.to_global(res["local"], res["root"], res["facing"])  # (B, N, J, 3)
