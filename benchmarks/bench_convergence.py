@@ -43,7 +43,10 @@ REPO = Path(__file__).resolve().parents[1]
 def curve(run: Path, length: str = "50") -> list[tuple[int, float, float]]:
     """(step, wall seconds, validation LRP at N = length) of every validation of a run."""
     out = []
-    for line in (run / "metrics.jsonl").read_text().splitlines():
+    log = run / "metrics.jsonl"
+    if not log.exists():  # not written yet: a compiled run logs its first step after compiling
+        return out
+    for line in log.read_text().splitlines():
         rec = json.loads(line)
         if "validation" in rec and length in rec["validation"]:
             out.append((rec["step"], rec["wall_s"], rec["validation"][length]["LRP"]))
@@ -99,9 +102,15 @@ def main() -> int:
     ap.add_argument("--new-procs", type=int, default=2,
                     help="processes of the new run, one thread each (DDP over the cores, after the baseline; "
                          "the config's train.batch_size is the per-process share); 1 = side by side")
+    ap.add_argument("--report", action="store_true",
+                    help="print the curves, times and ratio of the runs already in --out (a finished or "
+                         "interrupted benchmark), training nothing")
     args = ap.parse_args()
     args.sequential = args.sequential or args.new_procs > 1
     out = Path(args.out)
+    arms = {"baseline": (args.baseline_config, ["--reference-step"]), "new": (args.config, [])}
+    if args.report:
+        return report(out, arms)
     if out.exists() and any(out.iterdir()):
         sys.exit(f"bench_convergence: {out} is not empty; choose a new --out")
     out.mkdir(parents=True, exist_ok=True)
@@ -111,7 +120,6 @@ def main() -> int:
     cache = out / "cache"
     subprocess.run([sys.executable, "-m", "keydance", "prepare", args.data, "-o", str(cache), "--quiet"],
                    check=True, cwd=REPO)
-    arms = {"baseline": (args.baseline_config, ["--reference-step"]), "new": (args.config, [])}
     base_proc = launch("baseline", *arms["baseline"], cache, out, args.seed)
     if args.sequential and base_proc.wait():
         sys.exit(f"bench_convergence: the baseline run failed; see {out / 'baseline.log'}")
@@ -119,29 +127,42 @@ def main() -> int:
     # The new recipe may train on past the target (its step budget is the long run's): it is
     # stopped once the baseline has set the target and the new run has reached it, or once it
     # has trained as long as the baseline did without reaching it.
-    while True:
-        time.sleep(5)
-        if base_proc.poll() not in (None, 0):
-            new_proc.terminate()
-            sys.exit(f"bench_convergence: the baseline run failed; see {out / 'baseline.log'}")
-        done_new = new_proc.poll() is not None
-        if done_new and new_proc.returncode:
-            base_proc.terminate()
-            sys.exit(f"bench_convergence: the new run failed; see {out / 'new.log'}")
-        if base_proc.poll() is None:
-            continue
-        base_curve, new_curve = curve(out / "baseline"), curve(out / "new")
-        target, base_time = base_curve[-1][2], base_curve[-1][1]
-        if done_new or first_at(new_curve, target) or (new_curve and new_curve[-1][1] > base_time):
-            break
+    try:
+        while True:
+            time.sleep(5)
+            if base_proc.poll() not in (None, 0):
+                sys.exit(f"bench_convergence: the baseline run failed; see {out / 'baseline.log'}")
+            done_new = new_proc.poll() is not None
+            if done_new and new_proc.returncode:
+                sys.exit(f"bench_convergence: the new run failed; see {out / 'new.log'}")
+            if base_proc.poll() is None:
+                continue
+            base_curve, new_curve = curve(out / "baseline"), curve(out / "new")
+            target, base_time = base_curve[-1][2], base_curve[-1][1]
+            if done_new or first_at(new_curve, target) or (new_curve and new_curve[-1][1] > base_time):
+                break
+    except BaseException:  # a failure or ^C here must not leave a run training unwatched
+        for proc in (base_proc, new_proc):
+            if proc.poll() is None:
+                proc.terminate()
+        raise
     if not done_new:
         new_proc.terminate()  # its last checkpoint stays: `keydance train --resume --out OUT/new` goes on
         new_proc.wait()
+    return report(out, arms)
+
+
+def report(out: Path, arms: dict) -> int:
+    """Print both curves, the target, both times and their ratio; draw OUT/convergence.png."""
     runs = {name: curve(out / name) for name in arms}
     for name, pts in runs.items():
-        print(f"\n{name} ({arms[name][0]}): step, training s, validation LRP@50")
+        print(f"\n{name} (resolved config: {out / name / 'config.json'}): step, training s, validation LRP@50")
         for s_, t, v in pts:
             print(f"  {s_:5d} {t:8.1f} {v:7.2f}")
+    if not runs["baseline"] or not runs["new"]:
+        print("no curve to compare yet")
+        return 1
+    target = runs["baseline"][-1][2]
     base, new = first_at(runs["baseline"], target), first_at(runs["new"], target)
     print(f"\ntarget: validation LRP@50 {target:.2f} cm (the baseline after step {runs['baseline'][-1][0]})")
     print(f"baseline reaches it at step {base[0]} after {base[1]:.0f} s")

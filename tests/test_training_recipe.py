@@ -208,6 +208,15 @@ def test_compiled_step_gives_the_eager_loss():
         loss = compute_losses(pred, batch, net, loss_cfg, batch["bones"])["total"]
         loss.backward()
         out.append((float(loss.detach()), net.state_encoder[0].weight.grad.clone()))
+        if compiled:
+            # Another length, and scheduled sampling off, reuse the compiled frame step: its inputs'
+            # shapes and strides do not depend on N (else every curriculum length recompiles).
+            from torch._dynamo.utils import counters
+
+            graphs = counters["stats"]["unique_graphs"]
+            for n, beta in ((9, 0.0), (4, 0.5)):
+                net(_random_batch(skel, 3, n), beta=beta, generator=torch.Generator().manual_seed(3))
+            assert counters["stats"]["unique_graphs"] == graphs
     assert out[1][0] == pytest.approx(out[0][0], rel=1e-5)
     assert torch.allclose(out[0][1], out[1][1], rtol=1e-4, atol=1e-6)
 
