@@ -188,6 +188,24 @@ def test_vfac_unit_weighs_the_factor_loss():
     assert float(one) == pytest.approx(100 * float(ten), rel=1e-5)
 
 
+@pytest.mark.parametrize("N", [9, 14])  # both branches of L_key: N <= 2m and N > 2m
+def test_key_unit_weighs_the_keyframe_loss(N):
+    skel = get_skeleton("melody")
+    mc = ModelConfig(enc_hidden=(32, 16), dec_hidden=(32, 16), lstm_hidden=16, tf_heads=2, tf_head_dim=8, tf_ff=16,
+                     ctrl_out=16)
+    torch.manual_seed(0)
+    net = KeydanceNet(mc, skel)
+    batch = _random_batch(skel, 4, N)
+    pred = net(batch)
+    cfg = build_config("cpu").loss
+    ten = compute_losses(pred, batch, net, cfg, batch["bones"])
+    cfg.key_unit = 100.0
+    hundred = compute_losses(pred, batch, net, cfg, batch["bones"])
+    assert float(hundred["key"]) == pytest.approx(float(ten["key"]) / 100, rel=1e-5)
+    assert float(hundred["rec"]) == float(ten["rec"]) and float(hundred["vfac"]) == float(ten["vfac"])
+    assert float(hundred["total"]) < float(ten["total"])
+
+
 def test_compiled_step_gives_the_eager_loss():
     from keydance.model.compiled import compile_per_frame
 
