@@ -110,7 +110,7 @@ def main() -> int:
     out = Path(args.out)
     arms = {"baseline": (args.baseline_config, ["--reference-step"]), "new": (args.config, [])}
     if args.report:
-        return report(out, arms)
+        return report(out, tuple(arms))
     if out.exists() and any(out.iterdir()):
         sys.exit(f"bench_convergence: {out} is not empty; choose a new --out")
     out.mkdir(parents=True, exist_ok=True)
@@ -149,12 +149,13 @@ def main() -> int:
     if not done_new:
         new_proc.terminate()  # its last checkpoint stays: `keydance train --resume --out OUT/new` goes on
         new_proc.wait()
-    return report(out, arms)
+    return report(out, tuple(arms))
 
 
-def report(out: Path, arms: dict) -> int:
-    """Print both curves, the target, both times and their ratio; draw OUT/convergence.png."""
-    runs = {name: curve(out / name) for name in arms}
+def report(out: Path, names: tuple[str, ...]) -> int:
+    """Print the curves of the runs OUT/<name> (baseline and new), the target, both times and
+    their ratio; draw OUT/convergence.png."""
+    runs = {name: curve(out / name) for name in names}
     for name, pts in runs.items():
         print(f"\n{name} (resolved config: {out / name / 'config.json'}): step, training s, validation LRP@50")
         for s_, t, v in pts:

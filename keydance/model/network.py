@@ -49,9 +49,10 @@ def next_frame(root_y, state_y, base: dict, stats: dict, state_layout: Layout) -
             "vel": s["vel"] * stats["vel_std"], "contact_logits": s["contact_logits"]}
 
 
-def interp_base(ctx: dict, i: int) -> dict:
-    """Step i's frame of the interpolation prior (``KeydanceNet.prepare``): local, root, facing."""
-    return {"local": ctx["interp"][:, i], "root": ctx["centre"][:, i], "facing": ctx["interp_facing"][:, i]}
+def interp_base(interp, centre, interp_facing) -> dict:
+    """One step's frame of the interpolation prior (``KeydanceNet.prepare``'s ``interp``,
+    ``centre`` and ``interp_facing`` at that step) as ``next_frame``'s base: local, root, facing."""
+    return {"local": interp, "root": centre, "facing": interp_facing}
 
 
 class _Frames:
@@ -203,7 +204,7 @@ class KeydanceNet(CanonicalNet):
         x = self._features(cur, mix, vmix, traj_memory, vf_memory, centre, interp)
         top = self._recur(x, target_emb, pos_code, hc)
         # offsets from the interpolated pose (the prior) or from the current frame (SPEC 8)
-        base = {"local": interp, "root": centre, "facing": interp_facing} if self.cfg.interp_prior else cur
+        base = interp_base(interp, centre, interp_facing) if self.cfg.interp_prior else cur
         nxt = next_frame(*self._decode(top), base, self.stats(), self.state_layout)
         nxt["contacts"] = torch.sigmoid(nxt["contact_logits"])
         return nxt, hc
@@ -248,7 +249,6 @@ class KeydanceNet(CanonicalNet):
         """
         ctx = self.prepare(batch)
         frames = self._per_frame(ctx)
-        stats = self.stats()
         keys = ("local", "root", "facing", "contacts", "vel")
         B, N = ctx["root"].shape[0], ctx["root"].shape[1] - 1
         zeros = ctx["root"].new_zeros(B, self.cfg.lstm_hidden)

@@ -220,7 +220,8 @@ class NumpyRollout:
         out = np.zeros((B, N, self.net.J, 3), np.float32)
         for i in range(N):
             top = self._recur(self._features(i, cur, ctx, hist), ctx["target_emb"], ctx["pos_code"][:, i], hc)
-            base = interp_base(ctx, i) if self.cfg.interp_prior else cur
+            base = (interp_base(ctx["interp"][:, i], ctx["centre"][:, i], ctx["interp_facing"][:, i])
+                    if self.cfg.interp_prior else cur)
             cur = next_frame(*self._decode(top), base, self.stats, self.state_layout)
             cur["contacts"] = _sigmoid(cur["contact_logits"])
             nxt_global = positions_from_features(cur["root"], cur["facing"], cur["local"], self.r)
