@@ -335,3 +335,42 @@ def test_validation_shared_by_ranks_equals_one_process(cache5, monkeypatch):
     for N in windows:
         for k in ("LRP", "AVF", "ART"):
             assert shared[N][k] == pytest.approx(whole[N][k], rel=1e-6)
+
+
+def _val(step, lrp50):
+    return {"step": step, "validation": {"50": {"LRP": lrp50, "AVF": 0.5, "ART": 1.0}, "mean_LRP": lrp50}}
+
+
+def test_convergence_rule_on_the_best_validation_so_far():
+    from keydance.render.training import convergence
+
+    # Still falling: 60 by step 300 (the last quarter starts at 300 of 400), 50 at the end.
+    falling = [_val(s, v) for s, v in ((100, 70.0), (200, 65.0), (300, 60.0), (400, 50.0))]
+    c = convergence(falling)
+    assert c["cut_step"] == 300 and c["best_at_cut"] == 60.0 and c["best_at_end"] == 50.0
+    assert not c["converged"] and c["improvement"] == pytest.approx(1 / 6)
+    # Flat within noise: a noisy rise after the cut does not count as an improvement.
+    flat = [_val(s, v) for s, v in ((100, 70.0), (200, 50.0), (300, 49.9), (350, 51.0), (400, 49.8))]
+    c = convergence(flat)
+    assert c["converged"] and c["improvement"] == pytest.approx(0.1 / 49.9)
+    assert convergence([_val(400, 50.0)]) is None  # nothing before the cut
+
+
+def test_chained_fine_tune_counts_its_steps_on(tmp_path):
+    from keydance.render.training import chain, convergence, read_metrics
+
+    first = tmp_path / "a.jsonl"
+    first.write_text("\n".join(json.dumps(r) for r in (
+        {"step": 10, "total": 1.0}, _val(10, 60.0), {"step": 20, "total": 0.9}, _val(20, 55.0))))
+    second = tmp_path / "b"
+    second.mkdir()
+    (second / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in (
+        {"step": 10, "total": 0.8}, _val(10, 54.9), {"step": 20, "total": 0.7}, _val(20, 54.8))))
+    steps, vals = chain(read_metrics(first), read_metrics(second))
+    assert [r["step"] for r in steps] == [10, 20, 30, 40] and [r["step"] for r in vals] == [10, 20, 30, 40]
+    c = convergence(vals)  # the last quarter of 40 steps starts at 30: 54.9 -> 54.8
+    assert c["converged"] and c["best_at_cut"] == 54.9
+    r = run_cli("plot-training", second, "--before", first, "-o", tmp_path / "p.png")
+    assert r.returncode == 0, r.stderr
+    assert "0.18% over the last quarter (converged by the 1% rule)" in r.stdout
+    assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"

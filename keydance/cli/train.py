@@ -42,9 +42,13 @@ def _train(args) -> None:
 
 
 def _plot_training(args) -> None:
-    from keydance.render.training import plot_training
+    from keydance.render.training import chain, convergence, convergence_line, plot_training, read_metrics
 
-    out = plot_training(args.run, args.output)
+    out = plot_training(args.run, args.output, args.before)
+    vals = read_metrics(args.run)
+    if args.before:
+        vals = chain(read_metrics(args.before), vals)
+    print(convergence_line(convergence(vals[1])))
     print(out)
 
 
@@ -77,5 +81,7 @@ def register(sub) -> None:
     p = sub.add_parser("plot-training", help="draw a run's loss and validation curves to a PNG")
     p.add_argument("run")
     p.add_argument("-o", "--output", help="PNG path (default RUN/training.png)")
+    p.add_argument("--before", metavar="PREV",
+                   help="the run (or its metrics.jsonl) this one was --init-from: its curve comes first")
     p.set_defaults(func=_plot_training)
 

@@ -1,4 +1,7 @@
-"""``keydance plot-training RUN``: loss terms and validation curves of a run, to a PNG."""
+"""``keydance plot-training RUN``: loss terms and validation curves of a run, to a PNG, and the
+convergence rule the shipped models are trained to: validation LRP at N = 50 (its best so far)
+improved by less than 1% over the last quarter of the run. A fine-tune (``--init-from``) is one
+run with the run it started from: ``--before PREV`` puts PREV's curve first."""
 
 from __future__ import annotations
 
@@ -11,7 +14,10 @@ TERMS = ("total", "rec", "con", "root", "key", "vfac")
 
 
 def read_metrics(run: str | Path) -> tuple[list[dict], list[dict]]:
-    path = Path(run) / "metrics.jsonl"
+    """(training-step records, validation records) of a run folder or of its metrics.jsonl."""
+    path = Path(run)
+    if path.is_dir() or not path.name.endswith(".jsonl"):
+        path = path / "metrics.jsonl"
     if not path.is_file():
         raise KeydanceError("no metrics.jsonl in the run folder", run)
     steps, vals = [], []
@@ -28,7 +34,42 @@ def read_metrics(run: str | Path) -> tuple[list[dict], list[dict]]:
     return steps, vals
 
 
-def plot_training(run: str | Path, output: str | Path | None = None) -> Path:
+def chain(before: tuple[list[dict], list[dict]], after: tuple[list[dict], list[dict]]):
+    """One curve of a run and the fine-tune that started from its last weights: the fine-tune's
+    steps counted on from the first run's last step."""
+    offset = before[0][-1]["step"]
+    shifted = tuple([{**r, "step": r["step"] + offset} for r in recs] for recs in after)
+    return before[0] + shifted[0], before[1] + shifted[1]
+
+
+def convergence(vals: list[dict], length: str = "50", fraction: float = 0.25,
+                threshold: float = 0.01) -> dict | None:
+    """The 1% rule on the validation records: the best LRP at N = ``length`` up to the start of
+    the run's last ``fraction`` (by step) against the best at its end. None without validations
+    at that length on both sides of the cut."""
+    pts = [(r["step"], r["validation"][length]["LRP"]) for r in vals if length in r["validation"]]
+    if not pts:
+        return None
+    cut = pts[-1][0] * (1 - fraction)
+    before = [v for s, v in pts if s <= cut]
+    if not before or len(before) == len(pts):
+        return None
+    start, end = min(before), min(v for _, v in pts)
+    change = (start - end) / start
+    return {"length": int(length), "cut_step": int(cut), "last_step": pts[-1][0], "best_at_cut": start,
+            "best_at_end": end, "improvement": change, "converged": change < threshold}
+
+
+def convergence_line(c: dict | None) -> str:
+    if c is None:
+        return "convergence: not enough validations to judge"
+    verdict = "converged" if c["converged"] else "not converged"
+    return (f"convergence at N = {c['length']}: best validation LRP {c['best_at_cut']:.2f} cm by step "
+            f"{c['cut_step']}, {c['best_at_end']:.2f} cm by step {c['last_step']}: "
+            f"{100 * c['improvement']:.2f}% over the last quarter ({verdict} by the 1% rule)")
+
+
+def plot_training(run: str | Path, output: str | Path | None = None, before: str | Path | None = None) -> Path:
     import io
 
     import matplotlib
@@ -37,6 +78,11 @@ def plot_training(run: str | Path, output: str | Path | None = None) -> Path:
     import matplotlib.pyplot as plt
 
     steps, vals = read_metrics(run)
+    join = None
+    if before is not None:
+        first = read_metrics(before)
+        join = first[0][-1]["step"]
+        steps, vals = chain(first, (steps, vals))
     out = Path(output) if output else Path(run) / "training.png"
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4))
     x = [r["step"] for r in steps]
@@ -54,12 +100,17 @@ def plot_training(run: str | Path, output: str | Path | None = None) -> Path:
             ax2.plot(vx, [r["validation"][N]["LRP"] for r in vals], "o-", ms=2, label=f"N={N}")
             ax3.plot(vx, [r["validation"][N]["AVF"] for r in vals], "o-", ms=2, label=f"AVF N={N}")
             ax3.plot(vx, [r["validation"][N]["ART"] for r in vals], "s--", ms=2, label=f"ART N={N}")
-        ax2.set_title("validation LRP (cm, held-out clips)")
+        c = convergence(vals)
+        ax2.set_title("validation LRP (cm, held-out clips)" + (
+            "" if c is None else f"\nN = 50: {100 * c['improvement']:.1f}% over the last quarter"), fontsize=10)
         ax3.set_title("validation AVF / ART")
         ax2.set_xlabel("step")
         ax3.set_xlabel("step")
         ax2.legend(fontsize=7)
         ax3.legend(fontsize=6, ncol=2)
+    if join is not None:
+        for ax in (ax1, ax2, ax3):
+            ax.axvline(join, color="grey", lw=0.8, ls=":")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
