@@ -42,13 +42,10 @@ def _train(args) -> None:
 
 
 def _plot_training(args) -> None:
-    from keydance.render.training import chain, convergence, convergence_line, plot_training, read_metrics
+    from keydance.render.training import convergence_line, plot_training
 
-    out = plot_training(args.run, args.output, args.before)
-    vals = read_metrics(args.run)
-    if args.before:
-        vals = chain(read_metrics(args.before), vals)
-    print(convergence_line(convergence(vals[1])))
+    out, conv = plot_training(args.run, args.output, args.before)
+    print(convergence_line(conv))
     print(out)
 
 

@@ -69,7 +69,10 @@ def convergence_line(c: dict | None) -> str:
             f"{100 * c['improvement']:.2f}% over the last quarter ({verdict} by the 1% rule)")
 
 
-def plot_training(run: str | Path, output: str | Path | None = None, before: str | Path | None = None) -> Path:
+def plot_training(run: str | Path, output: str | Path | None = None,
+                  before: str | Path | None = None) -> tuple[Path, dict | None]:
+    """Draw the run's curves (after ``before``'s, if given) to a PNG; returns its path and the
+    convergence rule's figures (``convergence``) of the whole curve."""
     import io
 
     import matplotlib
@@ -93,6 +96,7 @@ def plot_training(run: str | Path, output: str | Path | None = None, before: str
     ax1.set_xlabel("step")
     ax1.set_title("training losses")
     ax1.legend(fontsize=7)
+    c = convergence(vals)
     if vals:
         vx = [r["step"] for r in vals]
         lengths = [k for k in vals[0]["validation"] if k != "mean_LRP"]
@@ -100,7 +104,6 @@ def plot_training(run: str | Path, output: str | Path | None = None, before: str
             ax2.plot(vx, [r["validation"][N]["LRP"] for r in vals], "o-", ms=2, label=f"N={N}")
             ax3.plot(vx, [r["validation"][N]["AVF"] for r in vals], "o-", ms=2, label=f"AVF N={N}")
             ax3.plot(vx, [r["validation"][N]["ART"] for r in vals], "s--", ms=2, label=f"ART N={N}")
-        c = convergence(vals)
         ax2.set_title("validation LRP (cm, held-out clips)" + (
             "" if c is None else f"\nN = 50: {100 * c['improvement']:.1f}% over the last quarter"), fontsize=10)
         ax3.set_title("validation AVF / ART")
@@ -117,4 +120,4 @@ def plot_training(run: str | Path, output: str | Path | None = None, before: str
     plt.close(fig)
     with atomic_write(out) as fh:
         fh.write(buf.getvalue())
-    return out
+    return out, c
