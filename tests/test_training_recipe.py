@@ -374,3 +374,6 @@ def test_chained_fine_tune_counts_its_steps_on(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "0.18% over the last quarter (converged by the 1% rule)" in r.stdout
     assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+    r = run_cli("plot-training", first)  # a log file, no -o: the PNG goes beside it
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "training.png").read_bytes()[:4] == b"\x89PNG"

@@ -13,11 +13,15 @@ from keydance.errors import KeydanceError, atomic_write
 TERMS = ("total", "rec", "con", "root", "key", "vfac")
 
 
+def metrics_path(run: str | Path) -> Path:
+    """The metrics log of ``run``: a run folder (its metrics.jsonl) or the .jsonl file itself."""
+    path = Path(run)
+    return path if path.name.endswith(".jsonl") and not path.is_dir() else path / "metrics.jsonl"
+
+
 def read_metrics(run: str | Path) -> tuple[list[dict], list[dict]]:
     """(training-step records, validation records) of a run folder or of its metrics.jsonl."""
-    path = Path(run)
-    if path.is_dir() or not path.name.endswith(".jsonl"):
-        path = path / "metrics.jsonl"
+    path = metrics_path(run)
     if not path.is_file():
         raise KeydanceError("no metrics.jsonl in the run folder", run)
     steps, vals = [], []
@@ -86,7 +90,7 @@ def plot_training(run: str | Path, output: str | Path | None = None,
         first = read_metrics(before)
         join = first[0][-1]["step"]
         steps, vals = chain(first, (steps, vals))
-    out = Path(output) if output else Path(run) / "training.png"
+    out = Path(output) if output else metrics_path(run).parent / "training.png"  # beside the log
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4))
     x = [r["step"] for r in steps]
     for term in TERMS:
