@@ -124,3 +124,25 @@ def test_evaluate_follow_both_gives_both_rows(tmp_path):
     res = json.loads((tmp_path / "ev" / "results.json").read_text())["results"]
     assert set(res) == {"Interpolation", "Interpolation + follow"}
     assert res["Interpolation + follow"]["lengths"]["10"]["g_v"] < res["Interpolation"]["lengths"]["10"]["g_v"]
+
+
+@needs_data
+def test_evaluate_split_keeps_the_checkpoints_validation_or_test_clips(tiny_cyprus):
+    """--split val scores the clips the checkpoint chose on, --split test the ones it held out;
+    the two never share a clip, and neither holds a training clip."""
+    from pathlib import Path
+
+    from keydance.checkpoint import load_checkpoint
+    from keydance.errors import KeydanceError
+    from keydance.evaluate.protocol import evaluate_checkpoints
+
+    split = load_checkpoint(tiny_cyprus)["split"]
+    clips = {}
+    for which in ("val", "test"):
+        run = evaluate_checkpoints([CYPRUS_23], [tiny_cyprus], ["interpolation"], [10], split=which, follow="off")
+        clips[which] = {Path(c).stem for c in run["clips"]}
+        assert clips[which] == {n for n, s in split.items() if s == which}, (which, split)
+    assert clips["val"] and clips["test"] and not clips["val"] & clips["test"]
+    trained = next(n for n, s in split.items() if s == "train")
+    with pytest.raises(KeydanceError, match="validation clips"):
+        evaluate_checkpoints([CYPRUS_23 / f"{trained}.bvh"], [tiny_cyprus], ["interpolation"], [10], split="val")

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from keydance.errors import KeydanceError
-from keydance.evaluate import DEFAULT_METHODS, FOLLOW_CHOICES, LENGTHS, METHODS, STRIDE
+from keydance.evaluate import DEFAULT_METHODS, FOLLOW_CHOICES, LENGTHS, METHODS, SPLITS, STRIDE
 
 
 def _read_requests(path: Path) -> list[dict]:
@@ -108,8 +108,9 @@ def register(sub) -> None:
     e.add_argument("--data", nargs="+", required=True)
     e.add_argument("--lengths", nargs="+", type=int, default=list(LENGTHS))
     e.add_argument("--methods", nargs="*", default=list(DEFAULT_METHODS))
-    e.add_argument("--split", choices=("test", "all"), default="test",
-                   help="test: only the clips the checkpoint held out (default); all: every clip given")
+    e.add_argument("--split", choices=SPLITS, default="test",
+                   help="test: only the clips the checkpoint held out (default); val: its validation "
+                        "clips (for choosing checkpoints and recipes); all: every clip given")
     e.add_argument("--stride", type=int, default=STRIDE)
     e.add_argument("--follow", choices=FOLLOW_CHOICES, default="on",
                    help="keydance rows with the velocity-factor following step, without it, or both "

@@ -14,3 +14,4 @@ METHODS = ("model", "interpolation", "interpolation+follow", "rmi")
 DEFAULT_METHODS = ("interpolation", "model")
 #: A checkpoint's keydance rows: with the velocity-factor following step, without it, or both.
 FOLLOW_CHOICES = ("on", "off", "both")
+SPLITS = ("test", "val", "all")  # which of --data's clips evaluate keeps (the checkpoint's split)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from keydance.errors import KeydanceError
-from keydance.evaluate import DEFAULT_METHODS, FOLLOW_CHOICES, LENGTHS, METHODS, STRIDE
+from keydance.evaluate import DEFAULT_METHODS, FOLLOW_CHOICES, LENGTHS, METHODS, SPLITS, STRIDE
 from keydance.metrics import DELTA_R, DELTA_V, aggregate, concat, transition_metrics
 from keydance.evaluate.report import format_markdown, save_report
 from keydance.kinematics import foot_contacts, median_bone_lengths
@@ -168,9 +168,9 @@ def _checkpoint_label(path: str | os.PathLike) -> str:
     return p.parent.name if p.stem.startswith("checkpoint") else p.stem
 
 
-def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, test_split: bool):
+def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, split: str):
     """({row label: predict_fn}, their common skeleton or None, the stems of the clips every
-    checkpoint held out for testing, or None unless ``test_split``)."""
+    checkpoint assigned to ``split`` ("test" or "val"), or None for ``split="all"``)."""
     rows: dict[str, PredictFn] = {}
     skeleton = test_stems = None
     for path in checkpoints:
@@ -197,9 +197,9 @@ def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, test
         if skeleton is not None and skel.name != skeleton.name:
             raise KeydanceError("checkpoints of different skeletons", path)
         skeleton = skel
-        if test_split:
+        if split != "all":
             # Cache clip names carry a 6-hex-digit suffix; the source stem is what --data holds.
-            stems = {re.sub(r"-[0-9a-f]{6}$", "", n) for n, sp in (ck.get("split") or {}).items() if sp == "test"}
+            stems = {re.sub(r"-[0-9a-f]{6}$", "", n) for n, sp in (ck.get("split") or {}).items() if sp == split}
             test_stems = stems if test_stems is None else test_stems & stems
     return rows, skeleton, test_stems
 
@@ -224,7 +224,8 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
     checkpoint (labelled by its run folder) the model with the following step ("LABEL",
     ``follow="on"``), without it ("LABEL (network only)", ``"off"``) or both; an RMI checkpoint
     gives "RMI (LABEL)", and with ``"both"`` also "RMI (LABEL) + follow". ``split="test"`` keeps
-    only the clips every checkpoint held out (``"all"``: every clip). Returns the run
+    only the clips every checkpoint held out for testing, ``"val"`` its validation clips (where
+    checkpoints and recipes are chosen), ``"all"`` every clip. Returns the run
     ``{"clips", "protocol": {lengths, stride, split}, "results", "markdown"}``.
     """
     for name in methods:
@@ -232,7 +233,9 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
             raise KeydanceError(f"unknown method {name!r}; choose {', '.join(METHODS)}")
     if follow not in FOLLOW_CHOICES:
         raise KeydanceError(f"follow must be one of {', '.join(FOLLOW_CHOICES)}, got {follow!r}")
-    rows, skeleton, test_stems = _checkpoint_rows(checkpoints, follow, split == "test")
+    if split not in SPLITS:
+        raise KeydanceError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
+    rows, skeleton, test_stems = _checkpoint_rows(checkpoints, follow, split)
     for name, label in (("interpolation+follow", "Interpolation + follow"), ("interpolation", "Interpolation")):
         if name in methods:
             rows = {label: predict_fn_for(name)[0], **rows}
@@ -244,7 +247,8 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
     if test_stems is not None:
         files = [f for f in files if clip_stem(f) in test_stems]
         if not files:
-            raise KeydanceError("none of the checkpoint's test clips is in --data (use --split all)")
+            which = "test" if split == "test" else "validation"
+            raise KeydanceError(f"none of the checkpoint's {which} clips is in --data (use --split all)")
     protocol = {"lengths": list(lengths), "stride": stride, "split": split}
     return _score_files(files, rows, lengths, stride, protocol, skeleton=skeleton)
 
