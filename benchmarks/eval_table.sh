@@ -5,18 +5,25 @@
 # with the step), on the melody test split. Two `keydance evaluate` runs in parallel (one
 # thread each), merged by benchmarks/merge_eval.py into OUT_DIR/results.md.
 #   bash benchmarks/eval_table.sh [RUNS_DIR] [OUT_DIR]
+# BUDGET=full scores the rows of `BUDGET=full bash benchmarks/train_table.sh` (each row's
+# checkpoint-best.pt, chosen on the validation clips) into docs/eval-table-full.
 set -euo pipefail
-runs=${1:-runs/table}
-out=${2:-docs/eval-table}
+budget=${BUDGET:-quarter}
+if [ "$budget" = full ]; then
+  runs=${1:-runs/table-full}; out=${2:-docs/eval-table-full}; ck=checkpoint-best.pt
+else
+  runs=${1:-runs/table}; out=${2:-docs/eval-table}; ck=checkpoint-last.pt
+fi
 py=${PYTHON:-.venv/bin/python}
 data=../shared/data/melody
 mkdir -p "$out"
 ev() { OMP_NUM_THREADS=1 $py -m keydance evaluate --follow both --data "$data" "$@"; }
 ev --methods interpolation interpolation+follow model --checkpoint checkpoints/melody.pt \
-  "$runs"/{whole,one_lstm,condition_fc}/checkpoint-last.pt --out "$out/part-a" > "$runs/eval-a.log" 2>&1 &
+  "$runs"/{whole,one_lstm,condition_fc}/$ck --out "$out/part-a" > "$runs/eval-a.log" 2>&1 &
 a=$!
-ev --methods model --checkpoint "$runs"/{one_decoder,no_vfac,no_key_loss,rmi}/checkpoint-last.pt \
-  "$runs"/rmi_1056/checkpoint-best.pt \
+extra=()
+[ "$budget" = full ] || extra=("$runs"/rmi_1056/checkpoint-best.pt)
+ev --methods model --checkpoint "$runs"/{one_decoder,no_vfac,no_key_loss,rmi}/$ck "${extra[@]}" \
   --out "$out/part-b" > "$runs/eval-b.log" 2>&1 &
 b=$!
 wait $a

@@ -1,21 +1,47 @@
 #!/usr/bin/env bash
-# Train every row of the README's comparison table (Tables 2-4) with one matched budget:
-# the cpu preset, 4 batches of 64 per curriculum epoch (264 steps, a quarter of the shipped
-# melody model's 1,056), the interpolation prior on, seed 0, no validation during training (each
-# row is its checkpoint-last.pt, so no run picks its best step on the test clips). Two runs at a
-# time, one thread each. rmi_1056 is RMI at the shipped model's own budget and recipe instead.
+# Train every row of the README's comparison table (Tables 2-4) with one matched budget.
 #   bash benchmarks/train_table.sh [CACHE_OR_DATA] [RUNS_DIR]
+# BUDGET=quarter (default): the cpu preset, 4 batches of 64 per curriculum epoch (264 steps, a
+#   quarter of the first melody model's 1,056), the interpolation prior on, seed 0, no validation
+#   during training (each row is its checkpoint-last.pt, so no run picks its best step on the
+#   test clips). Two runs at a time, one thread each. rmi_1056 is RMI at the first model's budget.
+# BUDGET=full: four times the first model's budget, 4,224 steps of 2 x 32 (configs/table-full.json:
+#   the compiled recipe's curriculum and cosine, L_vfac in 1 cm/frame; RMI configs/table-full-rmi.json),
+#   validation on the validation clips every 96 steps, each row its checkpoint-best.pt. One row at
+#   a time on both cores (torchrun, 2 processes of one thread): about 85 minutes a row on the
+#   2-core CPU. A stopped row resumes where it stopped. ROWS="whole no_vfac" picks rows;
+#   MAX_STEPS=N stops each row at step N (a smoke test).
 set -euo pipefail
+budget=${BUDGET:-quarter}
 data=${1:-cache/melody}
-runs=${2:-runs/table}
+if [ "$budget" = full ]; then runs=${2:-runs/table-full}; else runs=${2:-runs/table}; fi
 py=${PYTHON:-.venv/bin/python}
 mkdir -p "$runs"
 if [ -z "${1:-}" ]; then
   # One prepared cache (features, the seeded split, statistics) for every run; reused if there.
   $py -m keydance prepare ../shared/data/melody -o "$data"
 fi
-jobs=(whole one_lstm condition_fc one_decoder no_vfac no_key_loss rmi rmi_1056)
+if [ "$budget" = full ]; then
+  read -r -a jobs <<< "${ROWS:-whole one_lstm condition_fc one_decoder no_vfac no_key_loss rmi}"
+else
+  read -r -a jobs <<< "${ROWS:-whole one_lstm condition_fc one_decoder no_vfac no_key_loss rmi rmi_1056}"
+fi
 resume_flag() { [ -f "$1/checkpoint-last.pt" ] && echo --resume || true; }
+run_full() {
+  name=$1
+  # Both cores on one row: two DDP processes of one thread (the measured fastest layout here).
+  tr=(env OMP_NUM_THREADS=1 $py -m torch.distributed.run --standalone --nproc_per_node 2 -m keydance train
+      --preset cpu --data "$data" --out "$runs/$name" --threads 1 --quiet $(resume_flag "$runs/$name")
+      ${MAX_STEPS:+--max-steps $MAX_STEPS})
+  local rc=0
+  case $name in
+    rmi) "${tr[@]}" --method rmi --config configs/table-full-rmi.json ;;
+    whole) "${tr[@]}" --config configs/table-full.json ;;
+    *) "${tr[@]}" --config configs/table-full.json --ablation "$name" ;;
+  esac > "$runs/$name.log" 2>&1 || rc=$?
+  echo "$name done ($rc)"
+  return $rc
+}
 run_one() {
   name=$1
   if [ "$name" = rmi_1056 ]; then
@@ -34,5 +60,9 @@ run_one() {
   fi > "$runs/$name.log" 2>&1
   echo "$name done ($?)"
 }
-export -f run_one resume_flag; export data runs py
-printf '%s\n' "${jobs[@]}" | xargs -P 2 -I{} bash -c 'run_one {}'
+if [ "$budget" = full ]; then
+  for name in "${jobs[@]}"; do run_full "$name"; done
+else
+  export -f run_one resume_flag; export data runs py
+  printf '%s\n' "${jobs[@]}" | xargs -P 2 -I{} bash -c 'run_one {}'
+fi

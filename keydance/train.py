@@ -219,8 +219,12 @@ def restore(ck: dict | None, opt, path: Path) -> Progress:
 
 def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: bool = False,
           device: str = "cpu", progress: bool = True, skeleton: str | None = None,
-          family: ModelFamily | None = None, no_compile: bool = False) -> dict:
+          family: ModelFamily | None = None, no_compile: bool = False,
+          max_minutes: float | None = None) -> dict:
     """Train (or resume) a run in ``out``; returns a summary. Under torchrun, uses DDP.
+
+    ``max_minutes`` stops this process after that much wall clock (the step in flight finishes,
+    checkpoint-last is saved, ``--resume`` goes on from there): for time-limited machines.
 
     ``family`` defaults to the registry's for ``cfg``'s kind (``keydance.model.registry``).
     ``no_compile`` turns ``train.compile`` off, a resumed run's too (the numbers are the same to
@@ -246,7 +250,7 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
                         [str(d) for d in data])
     if dist.main:
         start_run_logs(run, cfg, None if ck is None else loop.progress.step)
-    loop.run(max_steps, progress)
+    loop.run(max_steps, progress, max_minutes)
     if dist.ddp:
         import torch.distributed as tdist
 
@@ -305,8 +309,9 @@ class TrainingLoop:
             with open(self.metrics_log, "a") as fh:
                 fh.write(json.dumps(rec) + "\n")
 
-    def run(self, max_steps: int | None, progress: bool) -> None:
-        """Train until the curriculum (or step budget) ends or ``max_steps``; save the last checkpoint."""
+    def run(self, max_steps: int | None, progress: bool, max_minutes: float | None = None) -> None:
+        """Train until the curriculum (or step budget) ends, ``max_steps`` or ``max_minutes`` of
+        wall clock; save the last checkpoint."""
         p = self.progress
         self.t0 = time.time()
         if self.dist.main and progress:
@@ -318,10 +323,23 @@ class TrainingLoop:
         while not self.curriculum.done(p.epoch, p.step) and (max_steps is None or p.step < max_steps):
             length, beta, losses = self.step()
             self.after_step(length, beta, losses)
+            if max_minutes is not None and self.out_of_time(max_minutes):
+                log.info("stopping at step %d: --max-minutes %g reached (resume with --resume)", p.step, max_minutes)
+                break
         if self.dist.main:
             self.save(best=not self.best_path.exists())
         if self.bar is not None:
             self.bar.close()
+
+    def out_of_time(self, max_minutes: float) -> bool:
+        """Whether this run's wall clock passed ``max_minutes``; under DDP rank 0's clock decides,
+        so every rank stops after the same step."""
+        late = torch.tensor([float(time.time() - self.t0 > 60.0 * max_minutes)], device=self.dist.device)
+        if self.dist.ddp:
+            import torch.distributed as tdist
+
+            tdist.broadcast(late, src=0)
+        return bool(late.item())
 
     def step(self) -> tuple[int, float, dict]:
         """One optimiser step on a batch drawn from (seed, rank, step) alone: (length, beta, losses)."""

@@ -251,6 +251,23 @@ def test_resume_refuses_data_with_another_split(cache5, tmp_path, tiny_config_pa
 
 
 @needs_data
+def test_max_minutes_stops_with_a_resumable_checkpoint(cache5, tmp_path, tiny_config_path):
+    """--max-minutes: a budget that is over after the first step stops the run there (not at
+    --max-steps), saves checkpoint-last, and --resume goes on from it; a non-positive budget is a
+    one-line error."""
+    run = tmp_path / "run"
+    base = ("train", "--preset", "cpu", "--config", tiny_config_path, "--data", cache5, "--out", run,
+            "--quiet", "--threads", "1")
+    r = run_cli(*base, "--max-steps", "50", "--max-minutes", "1e-6")
+    assert r.returncode == 0, r.stderr
+    assert load_checkpoint(run / "checkpoint-last.pt")["step"] == 1
+    assert run_cli(*base, "--max-steps", "3", "--resume").returncode == 0
+    assert load_checkpoint(run / "checkpoint-last.pt")["step"] == 3
+    r = run_cli(*base, "--max-steps", "4", "--resume", "--max-minutes", "0")
+    assert r.returncode == 2 and "--max-minutes" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@needs_data
 def test_no_compile_overrides_a_resumed_runs_config(cache5, tmp_path, tiny_config_path):
     """A run whose checkpoint asks for train.compile resumes eager with --no-compile, and its later
     checkpoints say so (the step stays the same numbers; compiling anew costs minutes)."""

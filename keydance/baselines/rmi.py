@@ -285,9 +285,9 @@ RMI = register(ModelFamily(
 
 def train_rmi(data: list[str] | str, out: str, max_steps: int | None = None, preset: str = "cpu",
               config: RMIConfig | None = None, resume: bool = False, device: str = "cpu",
-              progress: bool = True, skeleton: str | None = None) -> dict:
+              progress: bool = True, skeleton: str | None = None, max_minutes: float | None = None) -> dict:
     """Train (or resume) an RMI run in ``out`` with the main model's loop and curriculum (same
-    per-step random draws, same meaning of ``max_steps``); returns a summary.
+    per-step random draws, same meaning of ``max_steps`` and ``max_minutes``); returns a summary.
 
     ``config`` overrides ``preset``. Writes RUN/config.json, RUN/metrics.jsonl and
     RUN/checkpoint-{last,best}.pt (``ck["config"]["kind"] == "rmi"``).
@@ -295,7 +295,7 @@ def train_rmi(data: list[str] | str, out: str, max_steps: int | None = None, pre
     data = [str(data)] if isinstance(data, (str, Path)) else [str(d) for d in data]
     cfg = config if config is not None else rmi_preset(preset)
     return train(cfg, data, out, max_steps=max_steps, resume=resume, device=device, progress=progress,
-                 skeleton=skeleton, family=RMI)
+                 skeleton=skeleton, family=RMI, max_minutes=max_minutes)
 
 
 # ----- inference -----

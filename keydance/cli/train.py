@@ -11,6 +11,8 @@ def _train(args) -> None:
     import torch
 
     torch.set_num_threads(args.threads) if args.threads else None
+    if args.max_minutes is not None and not args.max_minutes > 0:
+        raise KeydanceError(f"--max-minutes must be a positive number of minutes, got {args.max_minutes}")
     if args.reference_step:
         from keydance.model import use_reference_step
 
@@ -23,7 +25,7 @@ def _train(args) -> None:
         cfg = None if args.resume else build_rmi_config(args.preset, args.config, args.seed)
         summary = train_rmi(args.data, args.out, max_steps=args.max_steps, preset=args.preset, config=cfg,
                             resume=args.resume, device=args.device, progress=not args.quiet,
-                            skeleton=args.skeleton)
+                            skeleton=args.skeleton, max_minutes=args.max_minutes)
     else:
         from keydance.model import build_config
         from keydance.train import train
@@ -33,7 +35,7 @@ def _train(args) -> None:
             cfg.train.init_from = str(args.init_from)
         summary = train(cfg, args.data, args.out, max_steps=args.max_steps, resume=args.resume,
                         device=args.device, progress=not args.quiet, skeleton=args.skeleton,
-                        no_compile=args.no_compile)
+                        no_compile=args.no_compile, max_minutes=args.max_minutes)
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:
@@ -58,6 +60,8 @@ def register(sub) -> None:
     t.add_argument("--data", nargs="+", required=True, help="data folders, clips or a prepared cache")
     t.add_argument("--out", required=True, metavar="RUN")
     t.add_argument("--max-steps", type=int)
+    t.add_argument("--max-minutes", type=float, metavar="M",
+                   help="stop after M minutes of wall clock, saving checkpoint-last (go on with --resume)")
     t.add_argument("--resume", action="store_true")
     t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     t.add_argument("--seed", type=int)
