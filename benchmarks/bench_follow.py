@@ -42,7 +42,7 @@ def main() -> None:
     ap.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "melody"))
     ap.add_argument("--per-clip", type=int, default=24)
     ap.add_argument("--lengths", type=int, nargs="+", default=[10, 50, 150])
-    ap.add_argument("--smooth", type=float, nargs="+", default=[0.25, SMOOTH, 1.0, 2.0])
+    ap.add_argument("--smooth", type=float, nargs="+", default=sorted({0.25, 0.5, SMOOTH, 1.0, 2.0}))
     ap.add_argument("--iterations", type=int, nargs="+", default=[ITERATIONS])
     ap.add_argument("--lr", type=float, default=LEARNING_RATE)
     ap.add_argument("--feet", type=float, nargs="+", default=[FEET])
