@@ -10,7 +10,8 @@
 #   validation on the validation clips every 96 steps, each row its checkpoint-best.pt. One row at
 #   a time on both cores (torchrun, 2 processes of one thread): about 85 minutes a row on the
 #   2-core CPU. A stopped row resumes where it stopped. ROWS="whole no_vfac" picks rows;
-#   MAX_STEPS=N stops each row at step N (a smoke test).
+#   MAX_STEPS=N stops each row at step N (a smoke test); MAX_MINUTES=M stops each row after M
+#   minutes with checkpoint-last saved (run the script again to resume it).
 set -euo pipefail
 budget=${BUDGET:-quarter}
 data=${1:-cache/melody}
@@ -32,7 +33,7 @@ run_full() {
   # Both cores on one row: two DDP processes of one thread (the measured fastest layout here).
   tr=(env OMP_NUM_THREADS=1 $py -m torch.distributed.run --standalone --nproc_per_node 2 -m keydance train
       --preset cpu --data "$data" --out "$runs/$name" --threads 1 --quiet $(resume_flag "$runs/$name")
-      ${MAX_STEPS:+--max-steps $MAX_STEPS})
+      ${MAX_STEPS:+--max-steps $MAX_STEPS} ${MAX_MINUTES:+--max-minutes $MAX_MINUTES})
   local rc=0
   case $name in
     rmi) "${tr[@]}" --method rmi --config configs/table-full-rmi.json ;;
