@@ -14,7 +14,6 @@ and the response slope: (generated at 1.5 - generated at 0.5) / (requested at 1.
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import warnings
 from pathlib import Path
@@ -28,6 +27,7 @@ SCALES = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
 def main() -> int:
     from keydance.checkpoint import load_checkpoint
     from keydance.data.cache import find_clips
+    from keydance.evaluate.protocol import split_stems
     from keydance.synthesis.pipeline import synthesize
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -41,8 +41,7 @@ def main() -> int:
     args = ap.parse_args()
     warnings.simplefilter("ignore")  # out-of-range control warnings: scaled factors are meant to leave the range
     ck = load_checkpoint(args.checkpoint)
-    # older checkpoints name clips with a short path hash: DANCE_C_2-32fdcd
-    names = {re.sub(r"-[0-9a-f]{6}$", "", n) for n, s in (ck.get("split") or {}).items() if s == args.split}
+    names = split_stems(ck, args.split)
     clips = [p for p in find_clips([args.data]) if (p.name if p.is_dir() else p.stem) in names]
     if not clips:
         sys.exit(f"bench_factor_response: none of the checkpoint's {args.split} clips is in {args.data}")

@@ -32,7 +32,7 @@ def main() -> None:
     from keydance.kinematics import foot_contacts as contact_labels
     from keydance.kinematics import foot_skating as _skate
     from keydance.kinematics import velocity_factors_of
-    from keydance.evaluate.protocol import window_starts
+    from keydance.evaluate.protocol import split_stems, window_starts
     from keydance.synthesis.inference import model_predict_fn
     from keydance.io import load_motion
     from keydance.synthesis.follow import follow_factors
@@ -53,7 +53,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     ck = load_checkpoint(args.checkpoint)
-    clips = sorted(n for n, s in (ck.get("split") or {}).items() if s == args.split)
+    clips = sorted(split_stems(ck, args.split))
     if not clips:
         raise SystemExit(f"bench_follow: {args.checkpoint} stores no {args.split} clips (train it with `keydance prepare`'s split)")
     net, _, skel = build_model(ck)

@@ -334,12 +334,14 @@ class TrainingLoop:
     def out_of_time(self, max_minutes: float) -> bool:
         """Whether this run's wall clock passed ``max_minutes``; under DDP rank 0's clock decides,
         so every rank stops after the same step."""
-        late = torch.tensor([float(time.time() - self.t0 > 60.0 * max_minutes)], device=self.dist.device)
-        if self.dist.ddp:
-            import torch.distributed as tdist
+        late = time.time() - self.t0 > 60.0 * max_minutes
+        if not self.dist.ddp:
+            return late
+        import torch.distributed as tdist
 
-            tdist.broadcast(late, src=0)
-        return bool(late.item())
+        flag = torch.tensor([float(late)], device=self.dist.device)
+        tdist.broadcast(flag, src=0)
+        return bool(flag.item())
 
     def step(self) -> tuple[int, float, dict]:
         """One optimiser step on a batch drawn from (seed, rank, step) alone: (length, beta, losses)."""

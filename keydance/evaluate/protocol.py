@@ -162,6 +162,13 @@ def clip_stem(path: Path) -> str:
     return path.name if path.is_dir() else path.stem
 
 
+def split_stems(ck: dict, which: str) -> set[str]:
+    """The stems (as ``--data`` holds them) of the clips a loaded checkpoint assigns to ``which``
+    ("train", "val" or "test"). Older checkpoints name cache clips with a short path hash
+    (DANCE_C_2-32fdcd); it is dropped."""
+    return {re.sub(r"-[0-9a-f]{6}$", "", n) for n, sp in (ck.get("split") or {}).items() if sp == which}
+
+
 def _checkpoint_label(path: str | os.PathLike) -> str:
     """The run folder of ``.../RUN/checkpoint-*.pt``, else the file's stem."""
     p = Path(path)
@@ -172,7 +179,7 @@ def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, spli
     """({row label: predict_fn}, their common skeleton or None, the stems of the clips every
     checkpoint assigned to ``split`` ("test" or "val"), or None for ``split="all"``)."""
     rows: dict[str, PredictFn] = {}
-    skeleton = test_stems = None
+    skeleton = kept = None
     for path in checkpoints:
         from keydance.checkpoint import build_model, load_checkpoint
         from keydance.synthesis.inference import model_predict_fn
@@ -198,10 +205,9 @@ def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, spli
             raise KeydanceError("checkpoints of different skeletons", path)
         skeleton = skel
         if split != "all":
-            # Cache clip names carry a 6-hex-digit suffix; the source stem is what --data holds.
-            stems = {re.sub(r"-[0-9a-f]{6}$", "", n) for n, sp in (ck.get("split") or {}).items() if sp == split}
-            test_stems = stems if test_stems is None else test_stems & stems
-    return rows, skeleton, test_stems
+            stems = split_stems(ck, split)
+            kept = stems if kept is None else kept & stems
+    return rows, skeleton, kept
 
 
 def _score_files(files: Sequence[Path], methods: Mapping[str, PredictFn], lengths: Sequence[int], stride: int,
@@ -235,7 +241,7 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
         raise KeydanceError(f"follow must be one of {', '.join(FOLLOW_CHOICES)}, got {follow!r}")
     if split not in SPLITS:
         raise KeydanceError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
-    rows, skeleton, test_stems = _checkpoint_rows(checkpoints, follow, split)
+    rows, skeleton, kept = _checkpoint_rows(checkpoints, follow, split)
     for name, label in (("interpolation+follow", "Interpolation + follow"), ("interpolation", "Interpolation")):
         if name in methods:
             rows = {label: predict_fn_for(name)[0], **rows}
@@ -244,8 +250,8 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
     from keydance.data.cache import find_clips
 
     files = find_clips(list(data))
-    if test_stems is not None:
-        files = [f for f in files if clip_stem(f) in test_stems]
+    if kept is not None:
+        files = [f for f in files if clip_stem(f) in kept]
         if not files:
             which = "test" if split == "test" else "validation"
             raise KeydanceError(f"none of the checkpoint's {which} clips is in --data (use --split all)")
