@@ -6,24 +6,49 @@
 # thread each), merged by benchmarks/merge_eval.py into OUT_DIR/results.md.
 #   bash benchmarks/eval_table.sh [RUNS_DIR] [OUT_DIR]
 # BUDGET=full scores the rows of `BUDGET=full bash benchmarks/train_table.sh` (each row's
-# checkpoint-best.pt, chosen on the validation clips) into docs/eval-table-full.
+# checkpoint-best.pt, chosen on the validation clips) one row at a time, as each finishes, into
+# docs/eval-table-full/rows/ROW (the baselines and the shipped model into rows/baselines), copies
+# each row's training log to docs/eval-table-full/curves/ROW-metrics.jsonl with its plot, and
+# merges whatever rows are scored into docs/eval-table-full/results.md. A row scored already is
+# not scored again (delete its folder to redo it); a row still training is left for later.
 set -euo pipefail
 budget=${BUDGET:-quarter}
-if [ "$budget" = full ]; then
-  runs=${1:-runs/table-full}; out=${2:-docs/eval-table-full}; ck=checkpoint-best.pt
-else
-  runs=${1:-runs/table}; out=${2:-docs/eval-table}; ck=checkpoint-last.pt
-fi
 py=${PYTHON:-.venv/bin/python}
 data=../shared/data/melody
-mkdir -p "$out"
 ev() { OMP_NUM_THREADS=1 $py -m keydance evaluate --follow both --data "$data" "$@"; }
+if [ "$budget" = full ]; then
+  runs=${1:-runs/table-full}; out=${2:-docs/eval-table-full}
+  rows=(whole one_lstm condition_fc one_decoder no_vfac no_key_loss rmi)
+  mkdir -p "$out/rows" "$out/curves"
+  if [ ! -f "$out/rows/baselines/results.json" ]; then
+    ev --methods interpolation interpolation+follow model --checkpoint checkpoints/melody.pt \
+      --out "$out/rows/baselines" > "$out/rows/baselines.log" 2>&1
+  fi
+  for name in "${rows[@]}"; do
+    [ -f "$out/rows/$name/results.json" ] && continue
+    state=$($py benchmarks/table_state.py status "$runs" --docs "$out" | sed -n "s/^$name: //p")
+    case $state in
+      finished*) ;;
+      *) echo "$name: $state, not scored"; continue ;;
+    esac
+    cp "$runs/$name/metrics.jsonl" "$out/curves/$name-metrics.jsonl"
+    $py -m keydance plot-training "$out/curves/$name-metrics.jsonl" -o "$out/curves/$name.png" \
+      | sed -n 1p > "$out/curves/$name-convergence.txt"
+    ev --methods model --checkpoint "$runs/$name/checkpoint-best.pt" --out "$out/rows/$name" \
+      > "$out/rows/$name.log" 2>&1
+    echo "$name: scored -> $out/rows/$name"
+  done
+  parts=("$out/rows/baselines")
+  for name in "${rows[@]}"; do [ -f "$out/rows/$name/results.json" ] && parts+=("$out/rows/$name"); done
+  $py benchmarks/merge_eval.py "$out" "${parts[@]}"
+  exit 0
+fi
+runs=${1:-runs/table}; out=${2:-docs/eval-table}; ck=checkpoint-last.pt
+mkdir -p "$out"
 ev --methods interpolation interpolation+follow model --checkpoint checkpoints/melody.pt \
   "$runs"/{whole,one_lstm,condition_fc}/$ck --out "$out/part-a" > "$runs/eval-a.log" 2>&1 &
 a=$!
-extra=()
-[ "$budget" = full ] || extra=("$runs"/rmi_1056/checkpoint-best.pt)
-ev --methods model --checkpoint "$runs"/{one_decoder,no_vfac,no_key_loss,rmi}/$ck "${extra[@]}" \
+ev --methods model --checkpoint "$runs"/{one_decoder,no_vfac,no_key_loss,rmi}/$ck "$runs"/rmi_1056/checkpoint-best.pt \
   --out "$out/part-b" > "$runs/eval-b.log" 2>&1 &
 b=$!
 wait $a

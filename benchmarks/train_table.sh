@@ -11,7 +11,10 @@
 #   a time on both cores (torchrun, 2 processes of one thread): about 85 minutes a row on the
 #   2-core CPU. A stopped row resumes where it stopped. ROWS="whole no_vfac" picks rows;
 #   MAX_STEPS=N stops each row at step N (a smoke test); MAX_MINUTES=M stops each row after M
-#   minutes with checkpoint-last saved (run the script again to resume it).
+#   minutes with checkpoint-last saved (run the script again to resume it). The table outlasts a
+#   session: `python benchmarks/table_state.py save` packs the row in progress into
+#   checkpoints/resume/table-full.tar (commit it), which this script unpacks first; rows already
+#   scored by `BUDGET=full bash benchmarks/eval_table.sh` (docs/eval-table-full/rows) are skipped.
 set -euo pipefail
 budget=${BUDGET:-quarter}
 data=${1:-cache/melody}
@@ -30,6 +33,7 @@ fi
 resume_flag() { [ -f "$1/checkpoint-last.pt" ] && echo --resume || true; }
 run_full() {
   name=$1
+  if [ -f "docs/eval-table-full/rows/$name/results.json" ]; then echo "$name: scored already, skipped"; return 0; fi
   # Both cores on one row: two DDP processes of one thread (the measured fastest layout here).
   tr=(env OMP_NUM_THREADS=1 $py -m torch.distributed.run --standalone --nproc_per_node 2 -m keydance train
       --preset cpu --data "$data" --out "$runs/$name" --threads 1 --quiet $(resume_flag "$runs/$name")
@@ -62,6 +66,7 @@ run_one() {
   echo "$name done ($?)"
 }
 if [ "$budget" = full ]; then
+  $py benchmarks/table_state.py restore "$runs"
   for name in "${jobs[@]}"; do run_full "$name"; done
 else
   export -f run_one resume_flag; export data runs py
