@@ -371,6 +371,14 @@ def test_convergence_rule_on_the_best_validation_so_far():
     c = convergence(flat)
     assert c["converged"] and c["improvement"] == pytest.approx(0.1 / 49.9)
     assert convergence([_val(400, 50.0)]) is None  # nothing before the cut
+    # Diverging: the best barely moved over the last quarter, but the run has turned away from it.
+    diverging = [_val(s, v) for s, v in ((100, 70.0), (200, 63.1), (300, 62.6), (350, 66.0), (400, 71.0))]
+    c = convergence(diverging)
+    assert c["improvement"] < 0.01 and c["unstable"] and not c["converged"]
+    from keydance.render.training import convergence_line
+
+    assert "not converged by the 1% rule); unstable: the last validation, 71.00 cm, is 13% above" in \
+        convergence_line(c)
 
 
 def test_chained_fine_tune_counts_its_steps_on(tmp_path):

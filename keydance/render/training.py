@@ -47,10 +47,12 @@ def chain(before: tuple[list[dict], list[dict]], after: tuple[list[dict], list[d
 
 
 def convergence(vals: list[dict], length: str = "50", fraction: float = 0.25,
-                threshold: float = 0.01) -> dict | None:
+                threshold: float = 0.01, unstable: float = 0.05) -> dict | None:
     """The 1% rule on the validation records: the best LRP at N = ``length`` up to the start of
-    the run's last ``fraction`` (by step) against the best at its end. None without validations
-    at that length on both sides of the cut."""
+    the run's last ``fraction`` (by step) against the best at its end. A run whose last
+    validation is more than ``unstable`` above its best has turned away from it (diverging), so
+    it is not converged whatever its best did. None without validations at that length on both
+    sides of the cut."""
     pts = [(r["step"], r["validation"][length]["LRP"]) for r in vals if length in r["validation"]]
     if not pts:
         return None
@@ -58,19 +60,24 @@ def convergence(vals: list[dict], length: str = "50", fraction: float = 0.25,
     before = [v for s, v in pts if s <= cut]
     if not before or len(before) == len(pts):
         return None
-    start, end = min(before), min(v for _, v in pts)
-    change = (start - end) / start
+    start, end, last = min(before), min(v for _, v in pts), pts[-1][1]
+    change, drift = (start - end) / start, (last - end) / end
     return {"length": int(length), "cut_step": int(cut), "last_step": pts[-1][0], "best_at_cut": start,
-            "best_at_end": end, "improvement": change, "converged": change < threshold}
+            "best_at_end": end, "improvement": change, "last": last, "drift": drift,
+            "unstable": drift > unstable, "converged": change < threshold and drift <= unstable}
 
 
 def convergence_line(c: dict | None) -> str:
     if c is None:
         return "convergence: not enough validations to judge"
     verdict = "converged" if c["converged"] else "not converged"
-    return (f"convergence at N = {c['length']}: best validation LRP {c['best_at_cut']:.2f} cm by step "
+    line = (f"convergence at N = {c['length']}: best validation LRP {c['best_at_cut']:.2f} cm by step "
             f"{c['cut_step']}, {c['best_at_end']:.2f} cm by step {c['last_step']}: "
             f"{100 * c['improvement']:.2f}% over the last quarter ({verdict} by the 1% rule)")
+    if c.get("unstable"):
+        line += (f"; unstable: the last validation, {c['last']:.2f} cm, is {100 * c['drift']:.0f}% above "
+                 "the best")
+    return line
 
 
 def plot_training(run: str | Path, output: str | Path | None = None,
