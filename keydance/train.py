@@ -12,7 +12,10 @@ import logging
 import math
 import os
 import random
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -311,7 +314,8 @@ class TrainingLoop:
 
     def run(self, max_steps: int | None, progress: bool, max_minutes: float | None = None) -> None:
         """Train until the curriculum (or step budget) ends, ``max_steps`` or ``max_minutes`` of
-        wall clock; save the last checkpoint."""
+        wall clock, or a SIGTERM / Ctrl-C arrives (the step in flight finishes); save the last
+        checkpoint."""
         p = self.progress
         self.t0 = time.time()
         if self.dist.main and progress:
@@ -320,28 +324,31 @@ class TrainingLoop:
             self.bar = tqdm(total=max_steps, initial=p.step, desc=self.family.label, unit="step", dynamic_ncols=True)
         self.model.train()
         self.frames_done, self.t_rate = 0, time.time()
-        while not self.curriculum.done(p.epoch, p.step) and (max_steps is None or p.step < max_steps):
-            length, beta, losses = self.step()
-            self.after_step(length, beta, losses)
-            if max_minutes is not None and self.out_of_time(max_minutes):
-                log.info("stopping at step %d: --max-minutes %g reached (resume with --resume)", p.step, max_minutes)
-                break
+        with stop_signals() as stop:
+            while not self.curriculum.done(p.epoch, p.step) and (max_steps is None or p.step < max_steps):
+                length, beta, losses = self.step()
+                self.after_step(length, beta, losses)
+                late = max_minutes is not None and time.time() - self.t0 > 60.0 * max_minutes
+                why = self.should_stop(late, bool(stop))
+                if why:
+                    log.info("stopping at step %d: %s (resume with --resume)", p.step,
+                             f"--max-minutes {max_minutes:g} reached" if why == "late" else f"{stop[0]} received")
+                    break
         if self.dist.main:
             self.save(best=not self.best_path.exists())
         if self.bar is not None:
             self.bar.close()
 
-    def out_of_time(self, max_minutes: float) -> bool:
-        """Whether this run's wall clock passed ``max_minutes``; under DDP rank 0's clock decides,
-        so every rank stops after the same step."""
-        late = time.time() - self.t0 > 60.0 * max_minutes
-        if not self.dist.ddp:
-            return late
-        import torch.distributed as tdist
+    def should_stop(self, late: bool, signalled: bool) -> str:
+        """"late", "signal" or "": under DDP the ranks agree (rank 0's clock, any rank's signal;
+        one small all-reduce a step), so every rank stops after the same step."""
+        if self.dist.ddp:
+            import torch.distributed as tdist
 
-        flag = torch.tensor([float(late)], device=self.dist.device)
-        tdist.broadcast(flag, src=0)
-        return bool(flag.item())
+            flags = torch.tensor([float(late and self.dist.main), float(signalled)], device=self.dist.device)
+            tdist.all_reduce(flags, op=tdist.ReduceOp.MAX)
+            late, signalled = bool(flags[0].item()), bool(flags[1].item())
+        return "late" if late else "signal" if signalled else ""
 
     def step(self) -> tuple[int, float, dict]:
         """One optimiser step on a batch drawn from (seed, rank, step) alone: (length, beta, losses)."""
@@ -415,6 +422,34 @@ class TrainingLoop:
         save_checkpoint(state, self.last_path)
         if best:
             save_checkpoint(state, self.best_path)
+
+
+def signal_handled() -> bool:
+    """Whether this process can catch SIGTERM / SIGINT (only a main thread may set handlers)."""
+    return threading.current_thread() is threading.main_thread()
+
+
+@contextmanager
+def stop_signals():
+    """While training: the first SIGTERM or SIGINT (Ctrl-C) asks for a stop after the step in
+    flight, so checkpoint-last holds every step done (a kill would lose up to checkpoint_every
+    steps); the list yielded gets the signal's name. A second SIGINT interrupts at once."""
+    got: list[str] = []
+    if not signal_handled():
+        yield got
+        return
+
+    def ask(signum, frame):
+        if got and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        got.append(signal.Signals(signum).name)
+
+    old = {sig: signal.signal(sig, ask) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield got
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def _control_stats(index: dict) -> dict:

@@ -341,3 +341,31 @@ def test_non_finite_loss_names_a_component_term(tiny, tmp_path):
                                 "3", "--config", str(cfg), "--threads", "1", "--quiet"])
     line = _one_error_line(code, err)
     assert "loss term 'total'" not in line, line
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_signal_saves_every_step_done(tiny, reference, sig):
+    """SIGTERM (what torchrun, a scheduler or `kill` sends) or Ctrl-C stops the real command
+    after the step in flight with every step done in checkpoint-last (here no periodic
+    checkpoint would have kept any), and --resume goes on to the uninterrupted run's weights."""
+    from keydance.checkpoint import load_checkpoint
+
+    folder, cache, _ = tiny
+    run = folder / f"stopped-{sig.name}"
+    cfg = folder / "cfg-rare-checkpoints.json"
+    cfg.write_text(json.dumps({**TINY, "train": {**TINY["train"], "checkpoint_every": 1000, "val_every": 1000}}))
+    t = Trainer(cache, run, cfg, resume=False, command=True)
+    assert wait(lambda: logged_steps(run) >= 3, t), t.report()
+    t.signal(sig)
+    code, _, err = t.finish(timeout=60)
+    assert code == 0, err
+    done = logged_steps(run)
+    step = load_checkpoint(run / "checkpoint-last.pt")["step"]
+    assert 3 <= step < STEPS and step == done, (step, done)
+    assert "Traceback" not in err
+
+    code, _, err = Trainer(cache, run, cfg, resume=True, command=True).finish()
+    assert code == 0, err
+    final = load_checkpoint(run / "checkpoint-last.pt")
+    assert final["step"] == STEPS
+    assert all(torch.equal(final["model"][k], reference["model"][k]) for k in reference["model"])

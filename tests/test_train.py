@@ -6,8 +6,10 @@ import json
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -96,6 +98,31 @@ def test_torchrun_two_processes(cache, tiny_config, tmp_path):
     steps = [json.loads(x)["step"] for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()
              if "validation" not in x]
     assert steps == [1, 2]
+
+
+@needs_data
+def test_torchrun_stops_every_rank_on_sigterm(cache, tmp_path):
+    """SIGTERM to torchrun reaches both ranks; they agree on the step to stop after (no rank left
+    waiting in an all-reduce), and rank 0 saves it."""
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({**TINY, "train": {**TINY["train"], "val_every": 1000, "checkpoint_every": 1000}}))
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "keydance",
+           "train", "--preset", "cpu", "--config", str(cfg), "--data", str(cache), "--out", str(run),
+           "--max-steps", "400", "--quiet", "--threads", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    log = run / "metrics.jsonl"
+    deadline = time.monotonic() + 240
+    while not (log.is_file() and len(log.read_text().splitlines()) >= 3):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-3000:]
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)  # torchrun itself exits non-zero on a signal
+    steps = [json.loads(x)["step"] for x in log.read_text().splitlines() if "validation" not in x]
+    ck = load_checkpoint(run / "checkpoint-last.pt")
+    assert 3 <= ck["step"] < 400, err[-3000:]
+    assert ck["step"] >= steps[-1] and ck["step"] - steps[-1] < TINY["train"].get("log_every", 10)
 
 
 @needs_data
