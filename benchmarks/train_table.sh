@@ -6,8 +6,9 @@
 #   during training (each row is its checkpoint-last.pt, so no run picks its best step on the
 #   test clips). Two runs at a time, one thread each. rmi_1056 is RMI at the first model's budget.
 # BUDGET=full: four times the first model's budget, 4,224 steps of 2 x 32 (configs/table-full.json:
-#   the compiled recipe's curriculum and cosine at peak lr 1e-3, L_vfac in 1 cm/frame; RMI
-#   configs/table-full-rmi.json, the same schedule), validation on the validation clips every 96
+#   the compiled recipe, configs/melody-fast-compiled.json: its curriculum, peak lr 2e-3 and cosine
+#   from step 1,056, L_vfac in 3 cm/frame; RMI configs/table-full-rmi.json, the same schedule;
+#   docs/training.md says why not L_vfac in 1 cm/frame), validation on the validation clips every 96
 #   steps, each row its checkpoint-best.pt. One row at a time on both cores (torchrun, 2
 #   processes of one thread): about two hours a row on the 2-core CPU (the README has the
 #   measured times). A stopped row resumes where it stopped. ROWS="whole no_vfac" picks rows;
