@@ -24,9 +24,10 @@ if [ "$budget" = full ]; then
     ev --methods interpolation interpolation+follow model --checkpoint checkpoints/melody.pt \
       --out "$out/rows/baselines" > "$out/rows/baselines.log" 2>&1
   fi
+  states=$($py benchmarks/table_state.py status "$runs" --docs "$out")  # once: it reads every row's checkpoint
   for name in "${rows[@]}"; do
     [ -f "$out/rows/$name/results.json" ] && continue
-    state=$($py benchmarks/table_state.py status "$runs" --docs "$out" | sed -n "s/^$name: //p")
+    state=$(sed -n "s/^$name: //p" <<< "$states")
     case $state in
       finished*) ;;
       *) echo "$name: $state, not scored"; continue ;;

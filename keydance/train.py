@@ -424,18 +424,13 @@ class TrainingLoop:
             save_checkpoint(state, self.best_path)
 
 
-def signal_handled() -> bool:
-    """Whether this process can catch SIGTERM / SIGINT (only a main thread may set handlers)."""
-    return threading.current_thread() is threading.main_thread()
-
-
 @contextmanager
 def stop_signals():
     """While training: the first SIGTERM or SIGINT (Ctrl-C) asks for a stop after the step in
     flight, so checkpoint-last holds every step done (a kill would lose up to checkpoint_every
     steps); the list yielded gets the signal's name. A second SIGINT interrupts at once."""
     got: list[str] = []
-    if not signal_handled():
+    if threading.current_thread() is not threading.main_thread():  # only a main thread may set handlers
         yield got
         return
 
