@@ -59,6 +59,8 @@ class Distributed:
     world: int
     rank: int
     device: torch.device
+    host_group: object = None  # a gloo group for host-side flags when the main group is nccl
+
 
     @property
     def ddp(self) -> bool:
@@ -70,7 +72,9 @@ class Distributed:
 
 
 def setup_distributed(device: str) -> Distributed:
-    """Join the torchrun process group if there is one (nccl on GPUs, gloo on CPUs)."""
+    """Join the torchrun process group if there is one (nccl on GPUs, gloo on CPUs). On GPUs a
+    second, gloo group carries the per-step stop flags, so agreeing on a stop is a host-to-host
+    exchange and never a device sync."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
@@ -83,6 +87,8 @@ def setup_distributed(device: str) -> Distributed:
             dist.init_process_group("nccl" if device == "cuda" else "gloo")
         if device == "cuda":
             torch.cuda.set_device(local)
+            host_group = dist.new_group(backend="gloo")
+            return Distributed(world, rank, torch.device(f"cuda:{local}"), host_group)
     return Distributed(world, rank, torch.device(device if device != "cuda" else f"cuda:{local}"))
 
 
@@ -341,12 +347,13 @@ class TrainingLoop:
 
     def should_stop(self, late: bool, signalled: bool) -> str:
         """"late", "signal" or "": under DDP the ranks agree (rank 0's clock, any rank's signal;
-        one small all-reduce a step), so every rank stops after the same step."""
+        one small all-reduce a step, on the host: gloo, over ``host_group`` beside nccl), so every
+        rank stops after the same step."""
         if self.dist.ddp:
             import torch.distributed as tdist
 
-            flags = torch.tensor([float(late and self.dist.main), float(signalled)], device=self.dist.device)
-            tdist.all_reduce(flags, op=tdist.ReduceOp.MAX)
+            flags = torch.tensor([float(late and self.dist.main), float(signalled)])
+            tdist.all_reduce(flags, op=tdist.ReduceOp.MAX, group=self.dist.host_group)
             late, signalled = bool(flags[0].item()), bool(flags[1].item())
         return "late" if late else "signal" if signalled else ""
 
