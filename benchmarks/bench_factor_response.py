@@ -8,7 +8,10 @@ mean generated factor over the transition's frames is set against the mean reque
 
 The network alone by default (``--follow`` adds the following step). ``--split`` picks the
 checkpoint's validation clips (for choosing) or its test clips (for reporting). Prints a table
-and the response slope: (generated at 1.5 - generated at 0.5) / (requested at 1.5 - requested at 0.5).
+and the response slope: (generated at 1.5 - generated at 0.5) / (requested at 1.5 - requested at 0.5),
+over all five parts and then part by part (velocity factors come from world-frame joint
+velocities, so the trunk's is mostly the given root path's own travel, which the scale leaves
+as it is).
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ def main() -> int:
     from keydance.checkpoint import load_checkpoint
     from keydance.data.cache import find_clips
     from keydance.evaluate.protocol import split_stems
+    from keydance.skeleton import PART_NAMES
     from keydance.synthesis.pipeline import synthesize
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -57,17 +61,24 @@ def main() -> int:
           f"{'with' if args.follow else 'without'} the following step")
     print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested |")
     print("| --- | --- | --- | --- |")
-    rows = {}
+    rows, parts = {}, {}
     for s in SCALES:
         req, gen = [], []
         for p, k in jobs:
             r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], velocity_scale=s, follow=args.follow)
-            req.append(r.target_factors[1:N].mean())
-            gen.append(r.generated_factors[1:N].mean())
-        rows[s] = (float(np.mean(req)), float(np.mean(gen)))
+            req.append(r.target_factors[1:N].mean(axis=0))
+            gen.append(r.generated_factors[1:N].mean(axis=0))
+        parts[s] = (np.mean(req, axis=0), np.mean(gen, axis=0))  # (5,) each: per part
+        rows[s] = (float(parts[s][0].mean()), float(parts[s][1].mean()))
         print(f"| {s:g} | {rows[s][0]:.2f} | {rows[s][1]:.2f} | {rows[s][1] / rows[s][0]:.2f} |", flush=True)
     slope = (rows[1.5][1] - rows[0.5][1]) / (rows[1.5][0] - rows[0.5][0])
     print(f"response slope between scales 0.5 and 1.5: {slope:.2f} (1 = follows exactly, 0 = ignores the control)")
+    print("\n| part | requested at 0.5 / 1.0 / 1.5 | generated at 0.5 / 1.0 / 1.5 | slope |")
+    print("| --- | --- | --- | --- |")
+    for i, name in enumerate(PART_NAMES):
+        rq, gn = ([parts[s][j][i] for s in (0.5, 1.0, 1.5)] for j in (0, 1))
+        print(f"| {name} | {' / '.join(f'{x:.2f}' for x in rq)} | {' / '.join(f'{x:.2f}' for x in gn)} "
+              f"| {(gn[2] - gn[0]) / (rq[2] - rq[0]):.2f} |")
     return 0
 
 
