@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -76,6 +77,22 @@ def _info(path, *extra, env=None) -> dict:
     proc = run_cli("info", path, "--json", *extra, env=env)
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout)
+
+
+@needs_data
+def test_a_closed_output_pipe_ends_quietly():
+    """``keydance info FILE | head -1``: the reader is gone before the output is written; the
+    command ends with 141 (SIGPIPE's shell code) and no traceback."""
+    from conftest import _keydance_command
+
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # every write to the pipe now fails, deterministically
+    try:
+        proc = subprocess.run(_keydance_command() + ["info", str(CYPRUS_23 / "Sophie_Sad.bvh")], stdout=write_end,
+                              stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert proc.returncode == 141 and proc.stderr == "", proc.stderr
 
 
 # ----- 7. recognition through the CLI, overrides, user skeletons -----
