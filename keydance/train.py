@@ -61,7 +61,6 @@ class Distributed:
     device: torch.device
     host_group: object = None  # a gloo group for host-side flags when the main group is nccl
 
-
     @property
     def ddp(self) -> bool:
         return self.world > 1
@@ -78,6 +77,7 @@ def setup_distributed(device: str) -> Distributed:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
+    host_group = None
     if device == "cuda" and not torch.cuda.is_available():
         raise KeydanceError("--device cuda was asked for but no CUDA GPU is available")
     if world > 1:
@@ -88,8 +88,7 @@ def setup_distributed(device: str) -> Distributed:
         if device == "cuda":
             torch.cuda.set_device(local)
             host_group = dist.new_group(backend="gloo")
-            return Distributed(world, rank, torch.device(f"cuda:{local}"), host_group)
-    return Distributed(world, rank, torch.device(device if device != "cuda" else f"cuda:{local}"))
+    return Distributed(world, rank, torch.device(device if device != "cuda" else f"cuda:{local}"), host_group)
 
 
 def open_run(out: str, resume: bool, dist: Distributed):

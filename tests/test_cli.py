@@ -9,7 +9,8 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import CYPRUS_23, CYPRUS_RAW, FINGERS, MELODY, chain_bvh_text, needs_data, run_cli
+from conftest import (CYPRUS_23, CYPRUS_RAW, FINGERS, MELODY, _keydance_command, chain_bvh_text, needs_data,
+                      run_cli)
 
 from keydance.io import load_motion
 
@@ -83,8 +84,6 @@ def _info(path, *extra, env=None) -> dict:
 def test_a_closed_output_pipe_ends_quietly():
     """``keydance info FILE | head -1``: the reader is gone before the output is written; the
     command ends with 141 (SIGPIPE's shell code) and no traceback."""
-    from conftest import _keydance_command
-
     read_end, write_end = os.pipe()
     os.close(read_end)  # every write to the pipe now fails, deterministically
     try:
