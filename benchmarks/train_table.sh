@@ -7,7 +7,8 @@
 #   test clips). Two runs at a time, one thread each. rmi_1056 is RMI at the first model's budget.
 # BUDGET=full: four times the first model's budget, 4,224 steps of 2 x 32 (configs/table-full.json:
 #   the compiled recipe, configs/melody-fast-compiled.json: its curriculum, peak lr 2e-3 and cosine
-#   from step 1,056, L_vfac in 3 cm/frame; RMI configs/table-full-rmi.json, the same schedule;
+#   from step 1,056, L_vfac in 3 cm/frame; RMI configs/table-full-rmi-1proc.json, the same schedule
+#   and global batch in one process;
 #   docs/training.md says why not L_vfac in 1 cm/frame), validation on the validation clips every 96
 #   steps, each row its checkpoint-best.pt. One row at a time on both cores (torchrun, 2
 #   processes of one thread): about two hours a row on the 2-core CPU (the README has the
@@ -42,7 +43,12 @@ run_full() {
       ${MAX_STEPS:+--max-steps $MAX_STEPS} ${MAX_MINUTES:+--max-minutes $MAX_MINUTES})
   local rc=0
   case $name in
-    rmi) "${tr[@]}" --method rmi --config configs/table-full-rmi.json ;;
+    # RMI (no Transformers) in one process of one thread with the same global batch of 64
+    # (configs/table-full-rmi-1proc.json), so it can share the machine with another run.
+    rmi) env OMP_NUM_THREADS=1 $py -m keydance train --method rmi --preset cpu --data "$data" \
+           --out "$runs/$name" --threads 1 --quiet $(resume_flag "$runs/$name") \
+           ${MAX_STEPS:+--max-steps $MAX_STEPS} ${MAX_MINUTES:+--max-minutes $MAX_MINUTES} \
+           --config configs/table-full-rmi-1proc.json ;;
     whole) "${tr[@]}" --config configs/table-full.json ;;
     *) "${tr[@]}" --config configs/table-full.json --ablation "$name" ;;
   esac > "$runs/$name.log" 2>&1 || rc=$?
