@@ -146,3 +146,23 @@ def test_evaluate_split_keeps_the_checkpoints_validation_or_test_clips(tiny_cypr
     trained = next(n for n, s in split.items() if s == "train")
     with pytest.raises(KeydanceError, match="validation clips"):
         evaluate_checkpoints([CYPRUS_23 / f"{trained}.bvh"], [tiny_cyprus], ["interpolation"], [10], split="val")
+
+
+@needs_data
+def test_evaluate_keeps_a_row_per_checkpoint_of_one_run(tiny_cyprus, tmp_path):
+    """A run's checkpoint-best and checkpoint-last share a run folder: each still gets its own row
+    (they once shared one label and the second replaced the first); one file twice is an error."""
+    import shutil
+
+    from keydance.errors import KeydanceError
+    from keydance.evaluate.protocol import evaluate_checkpoints
+
+    run = tmp_path / "run"
+    run.mkdir()
+    last, best = run / "checkpoint-last.pt", run / "checkpoint-best.pt"
+    shutil.copy(tiny_cyprus, last)
+    shutil.copy(tiny_cyprus, best)
+    res = evaluate_checkpoints([CYPRUS_23], [last, best], [], [10], split="val", follow="off")["results"]
+    assert set(res) == {"run/checkpoint-last (network only)", "run/checkpoint-best (network only)"}
+    with pytest.raises(KeydanceError, match="given twice"):
+        evaluate_checkpoints([CYPRUS_23], [last, last], [], [10], split="val", follow="off")

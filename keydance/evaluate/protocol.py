@@ -169,10 +169,18 @@ def split_stems(ck: dict, which: str) -> set[str]:
     return {re.sub(r"-[0-9a-f]{6}$", "", n) for n, sp in (ck.get("split") or {}).items() if sp == which}
 
 
-def _checkpoint_label(path: str | os.PathLike) -> str:
-    """The run folder of ``.../RUN/checkpoint-*.pt``, else the file's stem."""
-    p = Path(path)
-    return p.parent.name if p.stem.startswith("checkpoint") else p.stem
+def _checkpoint_labels(paths: Sequence[str | os.PathLike]) -> list[str]:
+    """A row label per checkpoint: the run folder of ``.../RUN/checkpoint-*.pt``, else the file's
+    stem; where two would share one (a run's checkpoint-best and checkpoint-last), "RUN/STEM",
+    then the whole path. The same file twice is an error, never a row silently lost."""
+    short = [p.parent.name if p.stem.startswith("checkpoint") else p.stem for p in map(Path, paths)]
+    longer = [f"{Path(p).parent.name}/{Path(p).stem}" for p in paths]
+    labels = [s if short.count(s) == 1 else lg if longer.count(lg) == 1 else str(p)
+              for s, lg, p in zip(short, longer, paths)]
+    for i, label in enumerate(labels):
+        if label in labels[:i]:
+            raise KeydanceError("checkpoint given twice", paths[i])
+    return labels
 
 
 def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, split: str):
@@ -180,12 +188,11 @@ def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, spli
     checkpoint assigned to ``split`` ("test" or "val"), or None for ``split="all"``)."""
     rows: dict[str, PredictFn] = {}
     skeleton = kept = None
-    for path in checkpoints:
+    for path, label in zip(checkpoints, _checkpoint_labels(checkpoints)):
         from keydance.checkpoint import build_model, load_checkpoint
         from keydance.synthesis.inference import model_predict_fn
 
         ck = load_checkpoint(path)
-        label = _checkpoint_label(path)
         if ck["config"].get("kind") == "rmi":
             from keydance.baselines.rmi import predict_fn_from_checkpoint
 
