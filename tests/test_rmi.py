@@ -133,3 +133,13 @@ def test_train_then_inbetween(cache, tmp_path):
     assert pos.shape == (N + 1, skel.num_joints, 3) and np.isfinite(pos).all()
     np.testing.assert_allclose(pos[0], gt[k1], atol=1e-6)
     np.testing.assert_allclose(pos[N], gt[k1 + N], atol=1e-6)
+    # RMI as published: the network's own motion, never the following step (it once ran by default)
+    from keydance.baselines.rmi import build_rmi
+    from keydance.features import motion_features
+    from keydance.synthesis.inference import generate, requests_from_motion
+
+    net, _, _ = build_rmi(ck)
+    reqs = requests_from_motion(gt, motion_features(load_motion(clip, skeleton=skel), skel), [k1], N)
+    own, followed = generate(net, reqs, skel, follow=False)[0], generate(net, reqs, skel, follow=True)[0]
+    np.testing.assert_allclose(pos, own, atol=1e-4)
+    assert np.abs(followed - own).max() > 1e-2

@@ -310,6 +310,7 @@ def build_rmi(ck: dict) -> tuple[RMINet, RMIConfig, Skeleton]:
 
 
 def predict_fn_from_checkpoint(ck: dict, batch_size: int = 256):
-    """(predict_fn, skeleton): a ``keydance.evaluate.PredictFn`` for a loaded RMI checkpoint."""
+    """(predict_fn, skeleton): a ``keydance.evaluate.PredictFn`` for a loaded RMI checkpoint, the
+    method as published: no velocity-factor following step (``following`` adds it)."""
     net, _, skel = build_rmi(ck)
-    return model_predict_fn(net, skel, batch_size=batch_size), skel
+    return model_predict_fn(net, skel, batch_size=batch_size, follow=False), skel
