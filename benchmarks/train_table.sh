@@ -37,20 +37,17 @@ resume_flag() { [ -f "$1/checkpoint-last.pt" ] && echo --resume || true; }
 run_full() {
   name=$1
   if [ -f "docs/eval-table-full/rows/$name/results.json" ]; then echo "$name: scored already, skipped"; return 0; fi
+  train=(-m keydance train --preset cpu --data "$data" --out "$runs/$name" --threads 1 --quiet
+         $(resume_flag "$runs/$name") ${MAX_STEPS:+--max-steps $MAX_STEPS} ${MAX_MINUTES:+--max-minutes $MAX_MINUTES})
   # Both cores on one row: two DDP processes of one thread (the measured fastest layout here).
-  tr=(env OMP_NUM_THREADS=1 $py -m torch.distributed.run --standalone --nproc_per_node 2 -m keydance train
-      --preset cpu --data "$data" --out "$runs/$name" --threads 1 --quiet $(resume_flag "$runs/$name")
-      ${MAX_STEPS:+--max-steps $MAX_STEPS} ${MAX_MINUTES:+--max-minutes $MAX_MINUTES})
+  ddp=(env OMP_NUM_THREADS=1 $py -m torch.distributed.run --standalone --nproc_per_node 2 "${train[@]}")
   local rc=0
   case $name in
     # RMI (no Transformers) in one process of one thread with the same global batch of 64
     # (configs/table-full-rmi-1proc.json), so it can share the machine with another run.
-    rmi) env OMP_NUM_THREADS=1 $py -m keydance train --method rmi --preset cpu --data "$data" \
-           --out "$runs/$name" --threads 1 --quiet $(resume_flag "$runs/$name") \
-           ${MAX_STEPS:+--max-steps $MAX_STEPS} ${MAX_MINUTES:+--max-minutes $MAX_MINUTES} \
-           --config configs/table-full-rmi-1proc.json ;;
-    whole) "${tr[@]}" --config configs/table-full.json ;;
-    *) "${tr[@]}" --config configs/table-full.json --ablation "$name" ;;
+    rmi) env OMP_NUM_THREADS=1 $py "${train[@]}" --method rmi --config configs/table-full-rmi-1proc.json ;;
+    whole) "${ddp[@]}" --config configs/table-full.json ;;
+    *) "${ddp[@]}" --config configs/table-full.json --ablation "$name" ;;
   esac > "$runs/$name.log" 2>&1 || rc=$?
   echo "$name done ($rc)"
   return $rc

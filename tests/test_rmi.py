@@ -127,7 +127,8 @@ def test_train_then_inbetween(cache, tmp_path):
     from keydance.io import load_motion
 
     skel = get_skeleton("melody")
-    gt = load_motion(clip, skeleton=skel).select(skel.joints)
+    motion = load_motion(clip, skeleton=skel)
+    gt = motion.select(skel.joints)
     with np.load(out) as z:
         pos = z["positions_0"]
     assert pos.shape == (N + 1, skel.num_joints, 3) and np.isfinite(pos).all()
@@ -139,7 +140,7 @@ def test_train_then_inbetween(cache, tmp_path):
     from keydance.synthesis.inference import generate, requests_from_motion
 
     net, _, _ = build_rmi(ck)
-    reqs = requests_from_motion(gt, motion_features(load_motion(clip, skeleton=skel), skel), [k1], N)
+    reqs = requests_from_motion(gt, motion_features(motion, skel), [k1], N)
     own, followed = generate(net, reqs, skel, follow=False)[0], generate(net, reqs, skel, follow=True)[0]
     np.testing.assert_allclose(pos, own, atol=1e-4)
     assert np.abs(followed - own).max() > 1e-2

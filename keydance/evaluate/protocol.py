@@ -173,8 +173,9 @@ def _checkpoint_labels(paths: Sequence[str | os.PathLike]) -> list[str]:
     """A row label per checkpoint: the run folder of ``.../RUN/checkpoint-*.pt``, else the file's
     stem; where two would share one (a run's checkpoint-best and checkpoint-last), "RUN/STEM",
     then the whole path. The same file twice is an error, never a row silently lost."""
-    short = [p.parent.name if p.stem.startswith("checkpoint") else p.stem for p in map(Path, paths)]
-    longer = [f"{Path(p).parent.name}/{Path(p).stem}" for p in paths]
+    ps = [Path(p) for p in paths]
+    short = [p.parent.name if p.stem.startswith("checkpoint") else p.stem for p in ps]
+    longer = [f"{p.parent.name}/{p.stem}" for p in ps]
     labels = [s if short.count(s) == 1 else lg if longer.count(lg) == 1 else str(p)
               for s, lg, p in zip(short, longer, paths)]
     for i, label in enumerate(labels):
