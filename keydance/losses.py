@@ -35,13 +35,22 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
     # of root positions, so its z-score can run far above the other groups'; 0.1 keeps it from
     # swamping L_rec. 0.5: the (cos, sin) error summed over its two components, halved to their
     # mean like every other group (about half the squared facing error, in rad^2).
+    local = (((pred["local"] - gt["local"]) / model.local_std) ** 2).flatten(2).mean(-1)  # (B, N) each
+    contacts = ((pred["contacts"] - gt["contacts"]) ** 2).mean(-1)
+    vel = (((pred["vel"] - gt["vel"]) / model.vel_std) ** 2).flatten(2).mean(-1)
+    if "gt_weight" in batch:
+        # Control-augmented windows (data.augment.scale_factor_controls) have no recorded
+        # in-between poses; their root path and facing are still the recorded ones.
+        w = batch["gt_weight"]
+        w = (w * (w.numel() / w.sum().clamp(min=1.0)))[:, None]
+        local, contacts, vel = local * w, contacts * w, vel * w
     rec = (
-        (((pred["local"] - gt["local"]) / model.local_std) ** 2).flatten(2).mean(-1)
+        local
         + (((pred["root"] - gt["root"]) / model.droot_std) ** 2).mean(-1) * 0.1
         + ((torch.cos(pred["facing"]) - torch.cos(gt["facing"])) ** 2 + (torch.sin(pred["facing"])
            - torch.sin(gt["facing"])) ** 2) * 0.5
-        + ((pred["contacts"] - gt["contacts"]) ** 2).mean(-1)
-        + (((pred["vel"] - gt["vel"]) / model.vel_std) ** 2).flatten(2).mean(-1)
+        + contacts
+        + vel
     ).mean()
     pos = pred["positions"] / u  # (B, N, J, 3)
     # --- consistency ---

@@ -26,6 +26,7 @@ import keydance.losses  # noqa: F401  (registers the "keydance" model family)
 from keydance.checkpoint import load_checkpoint, save_checkpoint
 from keydance.curriculum import Curriculum
 from keydance.data.cache import load_clips, prepare, read_index
+from keydance.data.augment import scale_factor_controls
 from keydance.data.windows import WindowSampler, to_torch, window_stats
 from keydance.errors import KeydanceError
 from keydance.features import FEATURE_VERSION
@@ -363,7 +364,10 @@ class TrainingLoop:
         rng = np.random.default_rng([tc.seed, self.dist.rank, p.step])
         length = int(rng.integers(min_len, max_len + 1))
         length = int(min(length, self.data.sampler.lengths.max() - 1))
-        batch = to_torch(self.data.sampler.sample(rng, tc.batch_size, length), dev)
+        arrays = self.data.sampler.sample(rng, tc.batch_size, length)
+        if tc.vfac_aug:
+            arrays = scale_factor_controls(arrays, rng, tc.vfac_aug, tuple(tc.vfac_aug_scale))
+        batch = to_torch(arrays, dev)
         gen = torch.Generator(device=dev).manual_seed(int(rng.integers(2**62)))
         beta = self.family.beta(cfg, self.curriculum, p.epoch)
         pred = self.model(batch, beta=beta, generator=gen)

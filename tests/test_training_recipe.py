@@ -402,3 +402,72 @@ def test_chained_fine_tune_counts_its_steps_on(tmp_path):
     r = run_cli("plot-training", first)  # a log file, no -o: the PNG goes beside it
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "training.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_control_augmentation_scales_the_factors_of_the_chosen_windows():
+    import numpy as np
+
+    from keydance.data.augment import scale_factor_controls
+    from keydance.errors import KeydanceError
+
+    rng = np.random.default_rng(3)
+    vfac = rng.random((64, 11, 5)).astype(np.float32) + 0.5
+    batch = {"vfac": vfac, "local": np.zeros((64, 11, 2, 3), np.float32)}
+    out = scale_factor_controls(batch, np.random.default_rng(1), 0.25, (1.2, 1.6))
+    chosen = out["gt_weight"] == 0
+    assert 5 < chosen.sum() < 30 and set(np.unique(out["gt_weight"])) <= {0.0, 1.0}
+    ratio = out["vfac"][:, 1:] / vfac[:, 1:]
+    assert np.allclose(ratio, ratio[:, :1, :1])  # one scale per window, every frame and part
+    assert np.all((ratio[chosen] >= 1.2 - 1e-6) & (ratio[chosen] <= 1.6 + 1e-6))
+    assert np.array_equal(out["vfac"][~chosen], vfac[~chosen])
+    assert np.array_equal(out["vfac"][:, 0], vfac[:, 0])  # the keyframe's own factor stays
+    assert out["local"] is batch["local"] and np.array_equal(batch["vfac"], vfac)  # input untouched
+    with pytest.raises(KeydanceError, match="vfac_aug"):
+        scale_factor_controls(batch, rng, 0.0, (1.0, 1.5))
+
+
+def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():
+    """A window with gt_weight 0 has no recorded in-between poses: changing them does not change
+    any loss term; the same change in a weighted window does. Weights of all 1 give the plain loss."""
+    skel = get_skeleton("melody")
+    mc = ModelConfig(enc_hidden=(32, 16), dec_hidden=(32, 16), lstm_hidden=16, tf_heads=2, tf_head_dim=8, tf_ff=16,
+                     ctrl_out=16)
+    torch.manual_seed(0)
+    net = KeydanceNet(mc, skel)
+    N = 9
+    batch = _random_batch(skel, 4, N)
+    pred = net(batch)
+    cfg = build_config("cpu").loss
+    plain = compute_losses(pred, batch, net, cfg, batch["bones"])
+    ones = compute_losses(pred, dict(batch, gt_weight=torch.ones(4)), net, cfg, batch["bones"])
+    assert all(float(ones[k]) == pytest.approx(float(plain[k]), rel=1e-6) for k in plain)
+    w = torch.tensor([1.0, 0.0, 1.0, 1.0])
+    moved = {k: v.clone() for k, v in batch.items()}
+    for k in ("local", "contacts", "vel"):  # in-between frames only: keyframes 0 and N stay
+        moved[k][1, 1:N] += 50.0
+    a = compute_losses(pred, dict(batch, gt_weight=w), net, cfg, batch["bones"])
+    b = compute_losses(pred, dict(moved, gt_weight=w), net, cfg, batch["bones"])
+    assert all(float(a[k]) == pytest.approx(float(b[k]), rel=1e-6) for k in a)
+    c = compute_losses(pred, moved, net, cfg, batch["bones"])
+    assert float(c["rec"]) > float(plain["rec"]) * 1.05
+
+
+@needs_data
+def test_control_augmented_training_runs_and_resumes_exactly(cache5, tmp_path, tiny_config_path):
+    cfg = dict(TINY, train=dict(TINY["train"], vfac_aug=0.5, vfac_aug_scale=[1.1, 1.5]))
+    p = tmp_path / "aug.json"
+    p.write_text(json.dumps(cfg))
+    base = ("train", "--preset", "cpu", "--config", p, "--quiet", "--threads", "1", "--data", cache5)
+    assert run_cli(*base, "--out", tmp_path / "a", "--max-steps", "4").returncode == 0
+    assert run_cli(*base, "--out", tmp_path / "b", "--max-steps", "2").returncode == 0
+    r = run_cli(*base, "--out", tmp_path / "b", "--max-steps", "4", "--resume")
+    assert r.returncode == 0, r.stderr
+    a, b = (load_checkpoint(tmp_path / x / "checkpoint-last.pt") for x in "ab")
+    assert a["config"]["train"]["vfac_aug"] == 0.5
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    plain = tmp_path / "plain"
+    assert run_cli("train", "--preset", "cpu", "--config", tiny_config_path, "--quiet", "--threads", "1",
+                   "--data", cache5, "--out", plain, "--max-steps", "4").returncode == 0
+    c = load_checkpoint(plain / "checkpoint-last.pt")
+    assert any(not torch.equal(a["model"][k], c["model"][k]) for k in a["model"])  # the augmentation did something
+

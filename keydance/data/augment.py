@@ -1,4 +1,5 @@
-"""Augmented copies of training clips: the left/right mirror image and other tempos."""
+"""Augmented training data: the left/right mirror image and other tempos of a clip, and windows
+whose velocity-factor control asks for faster body parts than they move."""
 
 from __future__ import annotations
 
@@ -29,3 +30,25 @@ def mirror_features(f: Features, skeleton: Skeleton) -> Features:
     pos = pos[:, skeleton.mirror_indices()] * np.array([-1.0, 1.0, 1.0])
     m = compute_features(pos, skeleton)
     return Features(**{k: v.astype(np.float32) for k, v in m.as_dict().items()})
+
+
+def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator, share: float,
+                          scales: tuple[float, float]) -> dict[str, np.ndarray]:
+    """Control augmentation: about ``share`` of the windows of a batch get their velocity-factor
+    control (frames 1..N; the keyframe's own factor at frame 0 stays) multiplied by a scale drawn
+    uniformly from ``scales``. No recorded motion moves that way on the same root path, so those
+    windows keep only the losses that need no ground-truth in-between poses (the keyframes, the
+    root path, consistency, L_vfac against the scaled control): ``gt_weight`` is 0 for them and 1
+    for the others, read by ``keydance.losses.compute_losses``."""
+    lo, hi = scales
+    if not (0.0 < share <= 1.0 and 0.0 < lo <= hi):
+        raise KeydanceError(f"train.vfac_aug must be in (0, 1] and train.vfac_aug_scale a range of "
+                            f"positive scales, got {share} and {scales}")
+    n = batch["vfac"].shape[0]
+    chosen = rng.random(n) < share
+    scale = np.where(chosen, rng.uniform(lo, hi, n), 1.0).astype(batch["vfac"].dtype)
+    out = dict(batch)
+    out["vfac"] = batch["vfac"].copy()
+    out["vfac"][:, 1:] *= scale[:, None, None]
+    out["gt_weight"] = (~chosen).astype(np.float32)
+    return out

@@ -86,6 +86,11 @@ class TrainConfig:
     ss_min: float = 0.0
     mirror: bool = True
     tempo: tuple[float, ...] = ()  # extra copies of every training clip played this much faster
+    # Control augmentation (keydance.data.augment.scale_factor_controls): this share of every
+    # batch asks for its velocity factors times a scale drawn from vfac_aug_scale, trained on
+    # the losses that need no ground-truth in-between poses. 0 = off (the paper's training).
+    vfac_aug: float = 0.0
+    vfac_aug_scale: tuple[float, float] = (1.0, 1.6)
     val_lengths: tuple[int, ...] = (10, 30, 50)
     val_stride: int = 25
     val_max_windows: int = 256
