@@ -11,7 +11,11 @@ checkpoint's validation clips (for choosing) or its test clips (for reporting). 
 and the response slope: (generated at 1.5 - generated at 0.5) / (requested at 1.5 - requested at 0.5),
 over all five parts and then part by part (velocity factors come from world-frame joint
 velocities, so the trunk's is mostly the given root path's own travel, which the scale leaves
-as it is).
+as it is). The acceleration column (mean |second difference| of every joint's position over
+the in-between frames, cm/frame^2; the recorded motion's on the same transitions beside it)
+tells larger movements from jitter: the recorded motion played s times as fast has s times its
+factors and s^2 times its acceleration, so an acceleration far above s^2 times the recorded one
+at scale s is jitter, not dance.
 """
 
 from __future__ import annotations
@@ -59,18 +63,23 @@ def main() -> int:
         jobs += [(p, k) for k in starts]
     print(f"{args.checkpoint}: {len(jobs)} transitions of N = {N} on {len(clips)} {args.split} clips, "
           f"{'with' if args.follow else 'without'} the following step")
-    print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested |")
-    print("| --- | --- | --- | --- |")
+    motions = {p: load_motion(p).positions for p in clips}
+    rec_acc = float(np.mean([_acceleration(motions[p][k:k + N + 1]) for p, k in jobs]))
+    print(f"recorded motion on these transitions: acceleration {rec_acc:.3f} cm/frame^2")
+    print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested | acceleration (cm/frame^2) |")
+    print("| --- | --- | --- | --- | --- |")
     rows, parts = {}, {}
     for s in SCALES:
-        req, gen = [], []
+        req, gen, acc = [], [], []
         for p, k in jobs:
             r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], velocity_scale=s, follow=args.follow)
             req.append(r.target_factors[1:N].mean(axis=0))
             gen.append(r.generated_factors[1:N].mean(axis=0))
+            acc.append(_acceleration(r.candidates[0].positions))
         parts[s] = (np.mean(req, axis=0), np.mean(gen, axis=0))  # (5,) each: per part
         rows[s] = (float(parts[s][0].mean()), float(parts[s][1].mean()))
-        print(f"| {s:g} | {rows[s][0]:.2f} | {rows[s][1]:.2f} | {rows[s][1] / rows[s][0]:.2f} |", flush=True)
+        print(f"| {s:g} | {rows[s][0]:.2f} | {rows[s][1]:.2f} | {rows[s][1] / rows[s][0]:.2f} "
+              f"| {np.mean(acc):.3f} |", flush=True)
     slope = (rows[1.5][1] - rows[0.5][1]) / (rows[1.5][0] - rows[0.5][0])
     print(f"response slope between scales 0.5 and 1.5: {slope:.2f} (1 = follows exactly, 0 = ignores the control)")
     print("\n| part | requested at 0.5 / 1.0 / 1.5 | generated at 0.5 / 1.0 / 1.5 | slope |")
@@ -80,6 +89,11 @@ def main() -> int:
         print(f"| {name} | {' / '.join(f'{x:.2f}' for x in rq)} | {' / '.join(f'{x:.2f}' for x in gn)} "
               f"| {(gn[2] - gn[0]) / (rq[2] - rq[0]):.2f} |")
     return 0
+
+
+def _acceleration(positions: np.ndarray) -> float:
+    """Mean |p[t+1] - 2 p[t] + p[t-1]| over the frames between the two keyframes and every joint."""
+    return float(np.linalg.norm(np.diff(positions, n=2, axis=0), axis=-1).mean())
 
 
 if __name__ == "__main__":
