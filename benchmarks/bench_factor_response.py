@@ -56,14 +56,14 @@ def main() -> int:
     from keydance.io import load_motion
 
     N = args.length
+    motions = {p: load_motion(p).positions for p in clips}  # (T, J, 3) cm, each clip read once
     jobs = []
     for p in clips:
-        T = load_motion(p).num_frames
+        T = motions[p].shape[0]
         starts = list(range(0, T - N - 1, args.stride))[: args.per_clip]
         jobs += [(p, k) for k in starts]
     print(f"{args.checkpoint}: {len(jobs)} transitions of N = {N} on {len(clips)} {args.split} clips, "
           f"{'with' if args.follow else 'without'} the following step")
-    motions = {p: load_motion(p).positions for p in clips}
     rec_acc = float(np.mean([_acceleration(motions[p][k:k + N + 1]) for p, k in jobs]))
     print(f"recorded motion on these transitions: acceleration {rec_acc:.3f} cm/frame^2")
     print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested | acceleration (cm/frame^2) |")

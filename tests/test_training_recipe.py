@@ -470,4 +470,3 @@ def test_control_augmented_training_runs_and_resumes_exactly(cache5, tmp_path, t
                    "--data", cache5, "--out", plain, "--max-steps", "4").returncode == 0
     c = load_checkpoint(plain / "checkpoint-last.pt")
     assert any(not torch.equal(a["model"][k], c["model"][k]) for k in a["model"])  # the augmentation did something
-
