@@ -95,4 +95,9 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from keydance.errors import KeydanceError
+
+    try:
+        raise SystemExit(main())
+    except KeydanceError as err:  # a missing or unreadable clip or checkpoint: one line, not a traceback
+        sys.exit(f"bench_controls: {err}")
