@@ -11,11 +11,13 @@ checkpoint's validation clips (for choosing) or its test clips (for reporting). 
 and the response slope: (generated at 1.5 - generated at 0.5) / (requested at 1.5 - requested at 0.5),
 over all five parts and then part by part (velocity factors come from world-frame joint
 velocities, so the trunk's is mostly the given root path's own travel, which the scale leaves
-as it is). The acceleration column (mean |second difference| of every joint's position over
-the in-between frames, cm/frame^2; the recorded motion's on the same transitions beside it)
-tells larger movements from jitter: the recorded motion played s times as fast has s times its
-factors and s^2 times its acceleration, so an acceleration far above s^2 times the recorded one
-at scale s is jitter, not dance.
+as it is). The reference line is the slope of a follower that meets each part's mean request,
+but never less than the root's own mean speed over the transition: what the request leaves
+possible on an unchanged path, read that way (a reading, not a bound). The acceleration column
+(mean |second difference| of every joint's position over the in-between frames, cm/frame^2; the
+recorded motion's on the same transitions beside it) tells larger movements from jitter: the
+recorded motion played s times as fast has s times its factors and s^2 times its acceleration,
+so an acceleration far above s^2 times the recorded one at scale s is jitter, not dance.
 """
 
 from __future__ import annotations
@@ -68,20 +70,27 @@ def main() -> int:
     print(f"recorded motion on these transitions: acceleration {rec_acc:.3f} cm/frame^2")
     print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested | acceleration (cm/frame^2) |")
     print("| --- | --- | --- | --- | --- |")
-    rows, parts = {}, {}
+    rows, parts, floored = {}, {}, {}
     for s in SCALES:
-        req, gen, acc = [], [], []
+        req, gen, acc, flo = [], [], [], []
         for p, k in jobs:
             r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], velocity_scale=s, follow=args.follow)
             req.append(r.target_factors[1:N].mean(axis=0))
             gen.append(r.generated_factors[1:N].mean(axis=0))
             acc.append(_acceleration(r.candidates[0].positions))
+            root_speed = np.linalg.norm(np.diff(r.trajectory[:N], axis=0), axis=-1)  # frames 1..N-1
+            flo.append(np.maximum(r.target_factors[1:N].mean(axis=0), root_speed.mean()))
         parts[s] = (np.mean(req, axis=0), np.mean(gen, axis=0))  # (5,) each: per part
         rows[s] = (float(parts[s][0].mean()), float(parts[s][1].mean()))
+        floored[s] = float(np.mean(flo))
         print(f"| {s:g} | {rows[s][0]:.2f} | {rows[s][1]:.2f} | {rows[s][1] / rows[s][0]:.2f} "
               f"| {np.mean(acc):.3f} |", flush=True)
     slope = (rows[1.5][1] - rows[0.5][1]) / (rows[1.5][0] - rows[0.5][0])
     print(f"response slope between scales 0.5 and 1.5: {slope:.2f} (1 = follows exactly, 0 = ignores the control)")
+    ref = (floored[1.5] - floored[0.5]) / (rows[1.5][0] - rows[0.5][0])
+    print(f"reference: a follower that meets every request but never moves a part slower on average than the "
+          f"given root path travels (over each transition) scores {ref:.2f} "
+          f"({floored[0.5]:.2f} / {floored[1.5]:.2f} cm/frame at 0.5 / 1.5); a reading, not a bound")
     print("\n| part | requested at 0.5 / 1.0 / 1.5 | generated at 0.5 / 1.0 / 1.5 | slope |")
     print("| --- | --- | --- | --- |")
     for i, name in enumerate(PART_NAMES):
