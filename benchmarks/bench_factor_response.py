@@ -48,7 +48,12 @@ def main() -> int:
     ap.add_argument("--stride", type=int, default=100, help="frames between transition starts")
     ap.add_argument("--per-clip", type=int, default=4, help="transitions per clip at most")
     ap.add_argument("--follow", action="store_true", help="with the following step (default: network only)")
+    ap.add_argument("--window", choices=("mixed", "requested"), default="mixed",
+                    help="a diagnostic: 'requested' feeds the velocity-factor controller the requested factors "
+                         "on past frames too, instead of the ones the network produced (the paper's mixture)")
     args = ap.parse_args()
+    if args.window == "requested":
+        _window_of_requests_only()
     warnings.simplefilter("ignore")  # out-of-range control warnings: scaled factors are meant to leave the range
     ck = load_checkpoint(args.checkpoint)
     names = split_stems(ck, args.split)
@@ -65,7 +70,8 @@ def main() -> int:
         starts = list(range(0, T - N - 1, args.stride))[: args.per_clip]
         jobs += [(p, k) for k in starts]
     print(f"{args.checkpoint}: {len(jobs)} transitions of N = {N} on {len(clips)} {args.split} clips, "
-          f"{'with' if args.follow else 'without'} the following step")
+          f"{'with' if args.follow else 'without'} the following step"
+          + ("; the factor window holds requested factors only (diagnostic)" if args.window == "requested" else ""))
     rec_acc = float(np.mean([_acceleration(motions[p][k:k + N + 1]) for p, k in jobs]))
     print(f"recorded motion on these transitions: acceleration {rec_acc:.3f} cm/frame^2")
     print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested | acceleration (cm/frame^2) |")
@@ -98,6 +104,21 @@ def main() -> int:
         print(f"| {name} | {' / '.join(f'{x:.2f}' for x in rq)} | {' / '.join(f'{x:.2f}' for x in gn)} "
               f"| {(gn[2] - gn[0]) / (rq[2] - rq[0]):.2f} |")
     return 0
+
+
+def _window_of_requests_only() -> None:
+    """Make the numpy rollout (what ``synthesize`` runs for these small batches) give the
+    velocity-factor controller the requested factors on the past frames of its window, where
+    the model (SPEC 4, the paper's mixture) puts the factors it has produced so far. The
+    trajectory window is left as it is."""
+    from keydance.model.rollout import NumpyRollout
+
+    features = NumpyRollout._features
+
+    def requested_only(self, i, cur, ctx, hist):
+        return features(self, i, cur, ctx, {**hist, "vfac": [ctx["vfac"][:, j] for j in range(len(hist["vfac"]))]})
+
+    NumpyRollout._features = requested_only
 
 
 def _acceleration(positions: np.ndarray) -> float:
