@@ -56,6 +56,13 @@ def main() -> int:
         _window_of_requests_only()
     warnings.simplefilter("ignore")  # out-of-range control warnings: scaled factors are meant to leave the range
     ck = load_checkpoint(args.checkpoint)
+    if args.window == "requested":
+        from keydance.checkpoint import build_model
+        from keydance.model import rollout
+
+        if not rollout.supported(build_model(ck)[0]):
+            sys.exit("bench_factor_response: --window requested needs a network the numpy rollout runs "
+                     "(Transformer controllers)")
     names = split_stems(ck, args.split)
     clips = [p for p in find_clips([args.data]) if (p.name if p.is_dir() else p.stem) in names]
     if not clips:
