@@ -74,9 +74,9 @@ def main() -> int:
         print(f"  foot lock, skating cm/frame per variant (before -> after): {skating}")
         print(f"  variants 3: mean per-joint distance between candidates {lock.variant_spread:.1f} cm")
 
-        rows = []
+        rows, by_scale = [], {}
         for s in SCALES:
-            r = synthesize(ck, keys, lengths, velocity_scale=s, **run)
+            r = by_scale[s] = synthesize(ck, keys, lengths, velocity_scale=s, **run)
             m = _inbetween_mask(r.num_frames, r.key_frames)
             rows.append((s, r.target_factors[m].mean(), r.generated_factors[m].mean(),
                          r.target_factors[m, trunk].mean(), r.generated_factors[m, trunk].mean()))
@@ -87,7 +87,7 @@ def main() -> int:
               f"(slope {slope:.2f})")
         print(f"  trunk at scale {SCALES[0]}: requested {rows[0][3]:.2f}, generated {rows[0][4]:.2f} cm/frame")
 
-        base = synthesize(ck, keys, lengths, trajectory="clip", **run)
+        base = by_scale[1.0]  # keys of one clip in order: the default trajectory is the clip's own ("clip")
         jump = synthesize(ck, keys, lengths, trajectory=f"clip+jump:{JUMP_CM:g}", **run)
         rise = jump.generated_trajectory[:, UP].max() - base.generated_trajectory[:, UP].max()
         print(f"  trajectory clip+jump:{JUMP_CM:g}: the root's highest point rises {rise:.1f} cm")

@@ -52,8 +52,6 @@ def main() -> int:
                     help="a diagnostic: 'requested' feeds the velocity-factor controller the requested factors "
                          "on past frames too, instead of the ones the network produced (the paper's mixture)")
     args = ap.parse_args()
-    if args.window == "requested":
-        _window_of_requests_only()
     warnings.simplefilter("ignore")  # out-of-range control warnings: scaled factors are meant to leave the range
     ck = load_checkpoint(args.checkpoint)
     if args.window == "requested":
@@ -63,6 +61,7 @@ def main() -> int:
         if not rollout.supported(build_model(ck)[0]):
             sys.exit("bench_factor_response: --window requested needs a network the numpy rollout runs "
                      "(Transformer controllers)")
+        _window_of_requests_only()
     names = split_stems(ck, args.split)
     clips = [p for p in find_clips([args.data]) if (p.name if p.is_dir() else p.stem) in names]
     if not clips:
@@ -88,11 +87,12 @@ def main() -> int:
         req, gen, acc, flo = [], [], [], []
         for p, k in jobs:
             r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], velocity_scale=s, follow=args.follow)
-            req.append(r.target_factors[1:N].mean(axis=0))
+            requested = r.target_factors[1:N].mean(axis=0)  # (5,)
+            req.append(requested)
             gen.append(r.generated_factors[1:N].mean(axis=0))
             acc.append(_acceleration(r.candidates[0].positions))
             root_speed = np.linalg.norm(np.diff(r.trajectory[:N], axis=0), axis=-1)  # frames 1..N-1
-            flo.append(np.maximum(r.target_factors[1:N].mean(axis=0), root_speed.mean()))
+            flo.append(np.maximum(requested, root_speed.mean()))
         parts[s] = (np.mean(req, axis=0), np.mean(gen, axis=0))  # (5,) each: per part
         rows[s] = (float(parts[s][0].mean()), float(parts[s][1].mean()))
         floored[s] = float(np.mean(flo))
