@@ -105,3 +105,53 @@ def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
     ck["slim_of"] = {"step": ck.get("step"), "source": Path(src).name}
     save_checkpoint(ck, dst)
     return ck
+
+
+# Buffers that are measured, not learned: a weight average must find them equal in every input.
+_MEASURED = ("_mean", "_std", "part_weights", "bone_index", "contact_index")
+
+
+def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:
+    """A weight average ("model soup", Wortsman et al. 2022) of checkpoints of one network
+    fine-tuned from the same start: each learned tensor the weighted mean of the inputs', the
+    normalisation statistics and index buffers (which must be equal) kept. Written slim (no
+    optimiser state: it is a model to evaluate or ship, not to resume); the rest of the first
+    checkpoint's contents (config, split, skeleton, examples) kept, the inputs named in
+    ``averaged_of``."""
+    import torch
+
+    srcs = [Path(s) for s in srcs]
+    if len(srcs) < 2:
+        raise KeydanceError("averaging needs at least two checkpoints", dst)
+    weights = [1.0 / len(srcs)] * len(srcs) if weights is None else [float(w) for w in weights]
+    if len(weights) != len(srcs) or min(weights) < 0 or abs(sum(weights) - 1.0) > 1e-6:
+        raise KeydanceError(f"averaging weights must be {len(srcs)} non-negative numbers that sum to 1, "
+                            f"got {weights}", dst)
+    cks = [load_checkpoint(s) for s in srcs]
+    first = cks[0]
+    for ck, src in zip(cks[1:], srcs[1:]):
+        for key in ("skeleton", "split", "feature_version"):
+            if ck.get(key) != first.get(key):
+                raise KeydanceError(f"cannot average: its {key} is not {srcs[0].name}'s", src)
+        if any(ck["config"].get(k) != first["config"].get(k) for k in ("kind", "model", "ablation")):
+            raise KeydanceError(f"cannot average: a different network from {srcs[0].name}'s", src)
+        if ck["model"].keys() != first["model"].keys() or any(
+                ck["model"][k].shape != v.shape for k, v in first["model"].items()):
+            raise KeydanceError(f"cannot average: its weights are not shaped as {srcs[0].name}'s", src)
+        for k, v in first["model"].items():
+            if (k.endswith(_MEASURED) or not v.is_floating_point()) and not torch.equal(ck["model"][k], v):
+                raise KeydanceError(f"cannot average: its {k} (measured, not learned) differs from "
+                                    f"{srcs[0].name}'s", src)
+    model = {}
+    for k, v in first["model"].items():
+        if k.endswith(_MEASURED) or not v.is_floating_point():
+            model[k] = v.clone()
+        else:
+            model[k] = sum(w * ck["model"][k].double() for w, ck in zip(weights, cks)).to(v.dtype)
+    out = {k: v for k, v in first.items() if k not in ("optimizer", "slim_of")}
+    out["model"] = model
+    out["best_val"] = None
+    out["averaged_of"] = [{"source": s.name, "step": ck.get("step"), "weight": w}
+                          for s, ck, w in zip(srcs, cks, weights)]
+    save_checkpoint(out, dst)
+    return out
