@@ -86,10 +86,14 @@ def build_model(ck: dict):
     return build_from_checkpoint(ck)
 
 
+# Buffers that are measured, not learned (not counted as parameters; a weight average must find
+# them equal in every input).
+_MEASURED = ("_mean", "_std", "part_weights", "bone_index", "contact_index")
+
+
 def checkpoint_info(path: str | os.PathLike) -> dict:
     ck = load_checkpoint(path)
-    params = sum(v.numel() for k, v in ck["model"].items()
-                 if not any(k.endswith(s) for s in ("_mean", "_std", "part_weights", "bone_index", "contact_index")))
+    params = sum(v.numel() for k, v in ck["model"].items() if not k.endswith(_MEASURED))
     return {"file": str(path), "step": ck.get("step"), "epoch": ck.get("epoch"),
             "preset": ck["config"].get("preset"), "ablation": ck["config"].get("ablation"),
             "skeleton": ck.get("skeleton", {}).get("name"), "parameters": int(params),
@@ -107,9 +111,6 @@ def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
     return ck
 
 
-# Buffers that are measured, not learned: a weight average must find them equal in every input.
-_MEASURED = ("_mean", "_std", "part_weights", "bone_index", "contact_index")
-
 
 def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:
     """A weight average ("model soup", Wortsman et al. 2022) of checkpoints of one network
@@ -123,6 +124,8 @@ def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:
     srcs = [Path(s) for s in srcs]
     if len(srcs) < 2:
         raise KeydanceError("averaging needs at least two checkpoints", dst)
+    if Path(dst).resolve() in {s.resolve() for s in srcs}:
+        raise KeydanceError("the average would overwrite one of its inputs; write it to a new file", dst)
     weights = [1.0 / len(srcs)] * len(srcs) if weights is None else [float(w) for w in weights]
     if len(weights) != len(srcs) or min(weights) < 0 or abs(sum(weights) - 1.0) > 1e-6:
         raise KeydanceError(f"averaging weights must be {len(srcs)} non-negative numbers that sum to 1, "

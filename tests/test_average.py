@@ -64,6 +64,9 @@ def test_average_refuses_another_network_or_split_or_bad_weights(pair):
         average_checkpoints([tmp / "a.pt", tmp / "e.pt"], tmp / "soup.pt")
     with pytest.raises(KeydanceError, match="sum to 1"):
         average_checkpoints([tmp / "a.pt", tmp / "b.pt"], tmp / "soup.pt", weights=[0.5, 0.6])
+    with pytest.raises(KeydanceError, match="overwrite one of its inputs"):
+        average_checkpoints([tmp / "a.pt", tmp / "b.pt"], tmp / "b.pt")
+    assert torch.equal(load_checkpoint(tmp / "b.pt")["model"]["local_std"], a["model"]["local_std"])
     with pytest.raises(KeydanceError, match="at least two"):
         average_checkpoints([tmp / "a.pt"], tmp / "soup.pt")
     assert not (tmp / "soup.pt").exists()
