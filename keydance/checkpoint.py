@@ -111,7 +111,6 @@ def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
     return ck
 
 
-
 def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:
     """A weight average ("model soup", Wortsman et al. 2022) of checkpoints of one network
     fine-tuned from the same start: each learned tensor the weighted mean of the inputs', the
@@ -132,6 +131,7 @@ def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:
                             f"got {weights}", dst)
     cks = [load_checkpoint(s) for s in srcs]
     first = cks[0]
+    kept = [k for k, v in first["model"].items() if k.endswith(_MEASURED) or not v.is_floating_point()]
     for ck, src in zip(cks[1:], srcs[1:]):
         for key in ("skeleton", "split", "feature_version"):
             if ck.get(key) != first.get(key):
@@ -141,16 +141,13 @@ def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:
         if ck["model"].keys() != first["model"].keys() or any(
                 ck["model"][k].shape != v.shape for k, v in first["model"].items()):
             raise KeydanceError(f"cannot average: its weights are not shaped as {srcs[0].name}'s", src)
-        for k, v in first["model"].items():
-            if (k.endswith(_MEASURED) or not v.is_floating_point()) and not torch.equal(ck["model"][k], v):
+        for k in kept:
+            if not torch.equal(ck["model"][k], first["model"][k]):
                 raise KeydanceError(f"cannot average: its {k} (measured, not learned) differs from "
                                     f"{srcs[0].name}'s", src)
-    model = {}
-    for k, v in first["model"].items():
-        if k.endswith(_MEASURED) or not v.is_floating_point():
-            model[k] = v.clone()
-        else:
-            model[k] = sum(w * ck["model"][k].double() for w, ck in zip(weights, cks)).to(v.dtype)
+    model = {k: v.clone() if k in kept else
+             sum(w * ck["model"][k].double() for w, ck in zip(weights, cks)).to(v.dtype)
+             for k, v in first["model"].items()}
     out = {k: v for k, v in first.items() if k not in ("optimizer", "slim_of")}
     out["model"] = model
     out["best_val"] = None
