@@ -99,7 +99,7 @@ def main() -> int:
         print(f"| {s:g} | {rows[s][0]:.2f} | {rows[s][1]:.2f} | {rows[s][1] / rows[s][0]:.2f} "
               f"| {np.mean(acc):.3f} |", flush=True)
     slope = (rows[1.5][1] - rows[0.5][1]) / (rows[1.5][0] - rows[0.5][0])
-    print(f"response slope between scales 0.5 and 1.5: {slope:.2f} (1 = follows exactly, 0 = ignores the control)")
+    print(f"response slope between scales 0.5 and 1.5: {slope:.3f} (1 = follows exactly, 0 = ignores the control)")
     ref = (floored[1.5] - floored[0.5]) / (rows[1.5][0] - rows[0.5][0])
     print(f"reference: a follower that meets every request but never moves a part slower on average than the "
           f"given root path travels (over each transition) scores {ref:.2f} "
