@@ -105,6 +105,16 @@ def test_ik_reproduces_a_clip(clip):
     assert np.abs(m2.positions[:, [m2.joints.index(n) for n in skel.joints]] - pos).max() < 1e-6
 
 
+def test_contact_gaps_of_a_frame_or_two_are_bridged():
+    from keydance.synthesis.ik import bridge_gaps
+
+    m = np.array([1, 1, 0, 1, 1, 0, 0, 1, 0, 0, 0, 1, 0], bool)
+    np.testing.assert_array_equal(bridge_gaps(m, 2), [1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 1, 0])
+    np.testing.assert_array_equal(bridge_gaps(m, 0), m)
+    # A gap at either end is not between two runs, so it stays.
+    np.testing.assert_array_equal(bridge_gaps(np.array([0, 1, 1, 0], bool), 2), [0, 1, 1, 0])
+
+
 def test_foot_lock_on_a_clip(clip):
     from keydance.kinematics import bone_lengths, foot_skating
     from keydance.kinematics import foot_contacts as contact_labels

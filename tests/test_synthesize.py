@@ -219,7 +219,7 @@ def test_foot_lock_lowers_skating_and_variants_differ(trained_melody, melody_key
     r = _quiet(synthesize, trained_melody, melody_keys, [30, 30], foot_lock=True, variants=3, seed=1)
     for c in r.candidates:
         print(f"foot skating {c.foot_skating_before:.3f} -> {c.foot_skating_after:.3f} cm/frame")
-        # Heel and toe each held at their own place: at least a halving (0.19-0.40 measured).
+        # Heel and toe each held at their own place: at least a halving (0.04-0.12 of before measured).
         assert c.foot_skating_after < 0.5 * c.foot_skating_before
         np.testing.assert_array_equal(c.positions[r.key_frames], np.stack([k.pose for k in r.keyframes]))
     print(f"variants differ by {r.variant_spread:.2f} cm per joint")

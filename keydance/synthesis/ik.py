@@ -284,11 +284,25 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), ends.tolist()))
 
 
+def bridge_gaps(mask: np.ndarray, gap: int) -> np.ndarray:
+    """``mask`` with every run of at most ``gap`` False frames between two True runs set True."""
+    out = np.array(mask, dtype=bool, copy=True)
+    for s, e in _runs(~out):
+        if s > 0 and e < len(out) - 1 and e - s + 1 <= gap:
+            out[s:e + 1] = True
+    return out
+
+
 def _hold(xz: np.ndarray, planted: np.ndarray, keys: np.ndarray, dist_key: np.ndarray,
-          blend: int, slow: float) -> tuple[np.ndarray, np.ndarray]:
+          blend: int, slow: float, gap: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Per frame, the (T, 2) horizontal shift that holds one joint still over its contact runs,
-    and a (T,) weight (1 inside runs, fading to 0 over ``blend`` frames outside)."""
+    and a (T,) weight (1 inside runs, fading to 0 over ``blend`` frames outside). Runs split by at
+    most ``gap`` unplanted frames are one contact: a label that flickers off for a frame or two
+    (a network's foot that slides at the speed threshold) would otherwise start a second hold at
+    a new place, and the joint would jump there inside the contact (measured: 6 to 7.5 cm in one
+    frame on a test clip, tests/test_synthesize.py)."""
     T = len(xz)
+    planted = bridge_gaps(planted, gap)
     delta = np.zeros((T, 2))
     weight = np.zeros(T)
     for s, e in _runs(planted):
