@@ -352,7 +352,8 @@ def foot_lock(positions: np.ndarray, contacts: np.ndarray, skeleton: Skeleton, k
     horizontal place over each of its contact runs: the keyframe's place where the run reaches a
     keyframe (or stops within ``blend`` slow frames of one; runs are cut at keyframes, and a
     run from keyframe to keyframe glides between their places), else the run's mean; the hold fades in and out over
-    ``blend`` frames outside the run, and near a keyframe the run does not reach. The whole foot (ankle and
+    ``blend`` frames outside the run, and near a keyframe the run does not reach; runs split by one
+    or two unplanted frames are held as one. The whole foot (ankle and
     below) moves rigidly by the heel's shift where the heel is planted, else by the toe's (a
     foot rolling onto its toe pivots about the toe); the knee and ankle are then re-solved from
     the hip by two-bone IK; heights are left as generated. Returns new positions (T, J, 3).
