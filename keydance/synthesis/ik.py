@@ -294,7 +294,7 @@ def bridge_gaps(mask: np.ndarray, gap: int) -> np.ndarray:
 
 
 def _hold(xz: np.ndarray, planted: np.ndarray, keys: np.ndarray, dist_key: np.ndarray,
-          blend: int, slow: float, gap: int = 2) -> tuple[np.ndarray, np.ndarray]:
+          blend: int, slow: float, gap: int) -> tuple[np.ndarray, np.ndarray]:
     """Per frame, the (T, 2) horizontal shift that holds one joint still over its contact runs,
     and a (T,) weight (1 inside runs, fading to 0 over ``blend`` frames outside). Runs split by at
     most ``gap`` unplanted frames are one contact: a label that flickers off for a frame or two
@@ -344,7 +344,7 @@ def _hold(xz: np.ndarray, planted: np.ndarray, keys: np.ndarray, dist_key: np.nd
 
 
 def foot_lock(positions: np.ndarray, contacts: np.ndarray, skeleton: Skeleton, key_frames: np.ndarray,
-              blend: int = 3) -> np.ndarray:
+              blend: int = 3, gap: int = 2) -> np.ndarray:
     """Pin planted feet and re-solve the legs by two-bone IK.
 
     positions: (T, J, 3) global cm; contacts: (T, 4) 0/1 labels (left heel, left toe, right heel,
@@ -352,8 +352,8 @@ def foot_lock(positions: np.ndarray, contacts: np.ndarray, skeleton: Skeleton, k
     horizontal place over each of its contact runs: the keyframe's place where the run reaches a
     keyframe (or stops within ``blend`` slow frames of one; runs are cut at keyframes, and a
     run from keyframe to keyframe glides between their places), else the run's mean; the hold fades in and out over
-    ``blend`` frames outside the run, and near a keyframe the run does not reach; runs split by one
-    or two unplanted frames are held as one. The whole foot (ankle and
+    ``blend`` frames outside the run, and near a keyframe the run does not reach; runs split by at most
+    ``gap`` unplanted frames are held as one. The whole foot (ankle and
     below) moves rigidly by the heel's shift where the heel is planted, else by the toe's (a
     foot rolling onto its toe pivots about the toe); the knee and ankle are then re-solved from
     the hip by two-bone IK; heights are left as generated. Returns new positions (T, J, 3).
@@ -366,9 +366,9 @@ def foot_lock(positions: np.ndarray, contacts: np.ndarray, skeleton: Skeleton, k
     for hip, knee, ankle, foot, cidx in leg_chains(skeleton):
         slow = skeleton.contact_speed
         d_heel, w_heel = _hold(out[:, cj[cidx[0]]][:, [0, 2]], contacts[:, cidx[0]] > 0.5, keys, dist_key, blend,
-                               slow)
+                               slow, gap)
         d_toe, w_toe = _hold(out[:, cj[cidx[1]]][:, [0, 2]], contacts[:, cidx[1]] > 0.5, keys, dist_key, blend,
-                             slow)
+                             slow, gap)
         delta = np.where((w_heel >= w_toe)[:, None], d_heel, d_toe)
         moved = np.nonzero(np.abs(delta).sum(axis=1) > 1e-9)[0]
         if not len(moved):
