@@ -9,7 +9,7 @@ mean generated factor over the transition's frames is set against the mean reque
 The network alone by default (``--follow`` adds the following step). ``--split`` picks the
 checkpoint's validation clips (for choosing) or its test clips (for reporting). Prints a table
 and the response slope: (generated at 1.5 - generated at 0.5) / (requested at 1.5 - requested at 0.5),
-over all five parts and then part by part (velocity factors come from world-frame joint
+over all five parts, then part by part and over the four limbs alone (velocity factors come from world-frame joint
 velocities, so the trunk's is mostly the given root path's own travel, which the scale leaves
 as it is). The reference line is the slope of a follower that meets each part's mean request,
 but never less than the root's own mean speed over the transition: what the request leaves
@@ -48,6 +48,9 @@ def main() -> int:
     ap.add_argument("--stride", type=int, default=100, help="frames between transition starts")
     ap.add_argument("--per-clip", type=int, default=4, help="transitions per clip at most")
     ap.add_argument("--follow", action="store_true", help="with the following step (default: network only)")
+    ap.add_argument("--headroom", action="store_true",
+                    help="also read the checkpoint's training clips: how often a recorded part moves 1.5 times "
+                         "as fast, for its root's speed, as the median window does")
     ap.add_argument("--window", choices=("mixed", "requested"), default="mixed",
                     help="a diagnostic: 'requested' feeds the velocity-factor controller the requested factors "
                          "on past frames too, instead of the ones the network produced (the paper's mixture)")
@@ -110,7 +113,46 @@ def main() -> int:
         rq, gn = ([parts[s][j][i] for s in (0.5, 1.0, 1.5)] for j in (0, 1))
         print(f"| {name} | {' / '.join(f'{x:.2f}' for x in rq)} | {' / '.join(f'{x:.2f}' for x in gn)} "
               f"| {(gn[2] - gn[0]) / (rq[2] - rq[0]):.2f} |")
+    limbs = [i for i, name in enumerate(PART_NAMES) if name != "trunk"]
+    rq, gn = ([float(np.mean(parts[s][j][limbs])) for s in (0.5, 1.5)] for j in (0, 1))
+    print(f"\nover the four limbs alone (the trunk's factor is mostly the given root path's travel): "
+          f"slope {(gn[1] - gn[0]) / (rq[1] - rq[0]):.3f}, generated {gn[0]:.2f} / {gn[1]:.2f} cm/frame for "
+          f"requested {rq[0]:.2f} / {rq[1]:.2f} at 0.5 / 1.5; a reading beside the Must's all-part slope above")
+    if args.headroom:
+        _headroom(ck, args.data, N)
     return 0
+
+
+def _headroom(ck: dict, data: str, N: int) -> None:
+    """What the recorded dance does: over the checkpoint's training clips, windows of N frames
+    every 10 frames (those whose root moves at least 0.3 cm/frame), each part group's mean factor
+    over its root's mean speed; the share of windows at 1.5 times the median of that ratio or more
+    says how often a dancer moves that part 1.5 times as fast on a path of the same speed."""
+    from keydance.data.cache import find_clips
+    from keydance.evaluate.protocol import split_stems
+    from keydance.io import load_motion
+    from keydance.kinematics import velocity_factors_of
+
+    names = split_stems(ck, "train")
+    ratios = {"trunk": [], "four limbs": []}
+    for p in find_clips([data]):
+        if (p.name if p.is_dir() else p.stem) not in names:
+            continue
+        m = load_motion(p)
+        vf = velocity_factors_of(m.positions, m.skeleton)  # (T-1, 5): frames 1..T-1
+        root = np.linalg.norm(np.diff(m.positions[:, m.skeleton.root_index], axis=0), axis=-1)
+        for k in range(0, len(vf) - N + 1, 10):
+            speed = root[k:k + N - 1].mean()
+            if speed >= 0.3:
+                ratios["trunk"].append(vf[k:k + N - 1, 0].mean() / speed)
+                ratios["four limbs"].append(vf[k:k + N - 1, 1:].mean() / speed)
+    print(f"\nheadroom on the {len(names)} training clips ({len(ratios['trunk'])} windows of N = {N}): "
+          "part factor / root speed")
+    for name, r in ratios.items():
+        r = np.asarray(r)
+        med = float(np.median(r))
+        print(f"  {name}: median {med:.2f}, 90th / 99th percentile {np.percentile(r, 90):.2f} / "
+              f"{np.percentile(r, 99):.2f}; windows at 1.5 x the median or more: {np.mean(r >= 1.5 * med):.1%}")
 
 
 def _window_of_requests_only() -> None:
