@@ -5,6 +5,7 @@ mean generated factor over the transition's frames is set against the mean reque
 
     .venv/bin/python benchmarks/bench_factor_response.py [--checkpoint checkpoints/melody.pt]
         [--data ../shared/data/melody] [--split val|test] [--length 50] [--follow]
+        [--bootstrap B] [--headroom]
 
 The network alone by default (``--follow`` adds the following step). ``--split`` picks the
 checkpoint's validation clips (for choosing) or its test clips (for reporting). Prints a table
@@ -48,6 +49,8 @@ def main() -> int:
     ap.add_argument("--stride", type=int, default=100, help="frames between transition starts")
     ap.add_argument("--per-clip", type=int, default=4, help="transitions per clip at most")
     ap.add_argument("--follow", action="store_true", help="with the following step (default: network only)")
+    ap.add_argument("--bootstrap", type=int, default=0, metavar="B",
+                    help="also print a 95%% interval of the slope from B resamplings of the clips (with replacement)")
     ap.add_argument("--headroom", action="store_true",
                     help="also read the checkpoint's training clips: how often a recorded part moves 1.5 times "
                          "as fast, for its root's speed, as the median window does")
@@ -85,7 +88,7 @@ def main() -> int:
     print(f"recorded motion on these transitions: acceleration {rec_acc:.3f} cm/frame^2")
     print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested | acceleration (cm/frame^2) |")
     print("| --- | --- | --- | --- | --- |")
-    rows, parts, floored = {}, {}, {}
+    rows, parts, floored, per_job = {}, {}, {}, {}
     for s in SCALES:
         req, gen, acc, flo = [], [], [], []
         for p, k in jobs:
@@ -97,12 +100,16 @@ def main() -> int:
             root_speed = np.linalg.norm(np.diff(r.trajectory[:N], axis=0), axis=-1)  # frames 1..N-1
             flo.append(np.maximum(requested, root_speed.mean()))
         parts[s] = (np.mean(req, axis=0), np.mean(gen, axis=0))  # (5,) each: per part
+        per_job[s] = (np.mean(req, axis=1), np.mean(gen, axis=1))  # (jobs,) each: over the parts
         rows[s] = (float(parts[s][0].mean()), float(parts[s][1].mean()))
         floored[s] = float(np.mean(flo))
         print(f"| {s:g} | {rows[s][0]:.2f} | {rows[s][1]:.2f} | {rows[s][1] / rows[s][0]:.2f} "
               f"| {np.mean(acc):.3f} |", flush=True)
     slope = (rows[1.5][1] - rows[0.5][1]) / (rows[1.5][0] - rows[0.5][0])
     print(f"response slope between scales 0.5 and 1.5: {slope:.3f} (1 = follows exactly, 0 = ignores the control)")
+    if args.bootstrap:
+        lo, hi = _clip_bootstrap(per_job, [p for p, _ in jobs], args.bootstrap)
+        print(f"  95% interval, the clips resampled {args.bootstrap} times: {lo:.3f} to {hi:.3f}")
     ref = (floored[1.5] - floored[0.5]) / (rows[1.5][0] - rows[0.5][0])
     print(f"reference: a follower that meets every request but never moves a part slower on average than the "
           f"given root path travels (over each transition) scores {ref:.2f} "
@@ -121,6 +128,20 @@ def main() -> int:
     if args.headroom:
         _headroom(ck, args.data, N)
     return 0
+
+
+def _clip_bootstrap(per_job: dict, clip_of_job: list, times: int) -> tuple[float, float]:
+    """2.5th and 97.5th percentiles of the response slope over ``times`` resamplings of the clips
+    with replacement (a clip's transitions go together: they share a dancer and a dance)."""
+    clips = sorted(set(map(str, clip_of_job)))
+    members = [np.flatnonzero([str(c) == name for c in clip_of_job]) for name in clips]
+    rng = np.random.default_rng(0)
+    slopes = []
+    for _ in range(times):
+        take = np.concatenate([members[i] for i in rng.integers(len(clips), size=len(clips))])
+        (r0, g0), (r1, g1) = ((per_job[s][0][take].mean(), per_job[s][1][take].mean()) for s in (0.5, 1.5))
+        slopes.append((g1 - g0) / (r1 - r0))
+    return float(np.percentile(slopes, 2.5)), float(np.percentile(slopes, 97.5))
 
 
 def _headroom(ck: dict, data: str, N: int) -> None:
