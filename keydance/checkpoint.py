@@ -101,12 +101,18 @@ def checkpoint_info(path: str | os.PathLike) -> dict:
             "best_val": ck.get("best_val"), "wall_time_s": ck.get("wall_time_s"), "machine": ck.get("machine")}
 
 
+def _source_name(path: Path) -> str:
+    """How a derived checkpoint names its source: the file's name, with its run folder for a
+    run's ``checkpoint-*.pt`` (every run has one of each)."""
+    return f"{path.parent.name}/{path.name}" if path.stem.startswith("checkpoint") else path.name
+
+
 def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
     """A copy of a checkpoint for shipping: everything but the optimiser state (which only
     ``--resume`` needs), so the file is a third of the size."""
     ck = load_checkpoint(src)
     ck = {k: v for k, v in ck.items() if k != "optimizer"}
-    ck["slim_of"] = {"step": ck.get("step"), "source": Path(src).name}
+    ck["slim_of"] = {"step": ck.get("step"), "source": _source_name(Path(src))}
     save_checkpoint(ck, dst)
     return ck
 
@@ -151,7 +157,7 @@ def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:
     out = {k: v for k, v in first.items() if k not in ("optimizer", "slim_of")}
     out["model"] = model
     out["best_val"] = None
-    out["averaged_of"] = [{"source": s.name, "step": ck.get("step"), "weight": w}
+    out["averaged_of"] = [{"source": _source_name(s), "step": ck.get("step"), "weight": w}
                           for s, ck, w in zip(srcs, cks, weights)]
     save_checkpoint(out, dst)
     return out

@@ -70,3 +70,45 @@ def test_average_refuses_another_network_or_split_or_bad_weights(pair):
     with pytest.raises(KeydanceError, match="at least two"):
         average_checkpoints([tmp / "a.pt"], tmp / "soup.pt")
     assert not (tmp / "soup.pt").exists()
+
+
+def test_average_and_slim_commands(pair):
+    from conftest import run_cli
+
+    tmp, a, b = pair
+    r = run_cli("average", tmp / "a.pt", tmp / "b.pt", "--weights", "0.25", "0.75", "-o", tmp / "soup.pt")
+    assert r.returncode == 0, r.stderr
+    assert "a.pt (step" in r.stdout and "x 0.75" in r.stdout
+    ref = average_checkpoints([tmp / "a.pt", tmp / "b.pt"], tmp / "ref.pt", weights=[0.25, 0.75])
+    soup = load_checkpoint(tmp / "soup.pt")
+    assert all(torch.equal(soup["model"][k], ref["model"][k]) for k in ref["model"])
+
+    r = run_cli("slim", tmp / "soup.pt", "-o", tmp / "soup-slim.pt")
+    assert r.returncode == 0, r.stderr
+    assert "optimizer" not in load_checkpoint(tmp / "soup-slim.pt")
+
+
+def test_average_and_slim_commands_refuse_bad_input_in_one_line(pair):
+    from conftest import run_cli
+
+    tmp, _, _ = pair
+    before = (tmp / "b.pt").read_bytes()
+    for args, what in ((("average", tmp / "a.pt", tmp / "missing.pt", "-o", tmp / "soup.pt"), "missing.pt"),
+                       (("average", tmp / "a.pt", tmp / "b.pt", "-o", tmp / "b.pt"), "overwrite"),
+                       (("average", tmp / "a.pt", tmp / "b.pt", "--weights", "0.5", "-o", tmp / "soup.pt"),
+                        "sum to 1"),
+                       (("slim", tmp / "b.pt", "-o", tmp / "b.pt"), "overwrite")):
+        r = run_cli(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and what in r.stderr and "Traceback" not in r.stderr
+    assert (tmp / "b.pt").read_bytes() == before and not (tmp / "soup.pt").exists()
+
+
+def test_a_runs_checkpoints_are_named_with_their_run_folder(pair):
+    tmp, a, b = pair
+    for run, ck in (("run-a", a), ("run-b", b)):
+        (tmp / run).mkdir()
+        save_checkpoint(ck, tmp / run / "checkpoint-last.pt")
+    out = average_checkpoints([tmp / "run-a" / "checkpoint-last.pt", tmp / "run-b" / "checkpoint-last.pt"],
+                              tmp / "soup.pt")
+    assert [d["source"] for d in out["averaged_of"]] == ["run-a/checkpoint-last.pt", "run-b/checkpoint-last.pt"]

@@ -1,7 +1,10 @@
-"""``keydance train`` (the paper's network or, with ``--method rmi``, the RMI baseline) and
-``keydance plot-training``; torch loads only when they run."""
+"""``keydance train`` (the paper's network or, with ``--method rmi``, the RMI baseline),
+``keydance plot-training``, and the checkpoint tools ``keydance average`` and ``keydance slim``;
+torch loads only when they run."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 from keydance.errors import KeydanceError
 from keydance.model.config import ABLATIONS
@@ -51,6 +54,24 @@ def _plot_training(args) -> None:
     print(out)
 
 
+def _average(args) -> None:
+    from keydance.checkpoint import average_checkpoints
+
+    out = average_checkpoints(args.checkpoints, args.output, weights=args.weights)
+    parts = ", ".join(f"{d['source']} (step {d['step']}) x {d['weight']:g}" for d in out["averaged_of"])
+    print(f"{args.output}: the average of {parts}")
+
+
+def _slim(args) -> None:
+    from keydance.checkpoint import slim_checkpoint
+
+    if Path(args.output).resolve() == Path(args.checkpoint).resolve():
+        raise KeydanceError("the slim copy would overwrite its input; write it to a new file", args.output)
+    ck = slim_checkpoint(args.checkpoint, args.output)
+    print(f"{args.output}: step {ck.get('step')} of {Path(args.checkpoint).name}, without the optimiser state "
+          f"({Path(args.output).stat().st_size / 1e6:.1f} MB)")
+
+
 def register(sub) -> None:
     t = sub.add_parser("train", help="train the network (also under torchrun for DDP)")
     t.add_argument("--method", choices=("keydance", "rmi"), default="keydance",
@@ -85,4 +106,17 @@ def register(sub) -> None:
     p.add_argument("--before", metavar="PREV",
                    help="the run (or its metrics.jsonl) this one was --init-from: its curve comes first")
     p.set_defaults(func=_plot_training)
+
+    a = sub.add_parser("average", help="a weight average of checkpoints fine-tuned from the same start "
+                                       "(a \"model soup\"; the shipped melody.pt is one)")
+    a.add_argument("checkpoints", nargs="+", metavar="CK")
+    a.add_argument("-o", "--output", required=True, metavar="OUT", help="the averaged checkpoint (a new file)")
+    a.add_argument("--weights", nargs="+", type=float, metavar="W",
+                   help="one weight per checkpoint, non-negative, summing to 1 (default: uniform)")
+    a.set_defaults(func=_average)
+
+    s = sub.add_parser("slim", help="a checkpoint without its optimiser state, for shipping (a third of the size)")
+    s.add_argument("checkpoint", metavar="CK")
+    s.add_argument("-o", "--output", required=True, metavar="OUT")
+    s.set_defaults(func=_slim)
 
