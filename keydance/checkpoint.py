@@ -94,11 +94,19 @@ _MEASURED = ("_mean", "_std", "part_weights", "bone_index", "contact_index")
 def checkpoint_info(path: str | os.PathLike) -> dict:
     ck = load_checkpoint(path)
     params = sum(v.numel() for k, v in ck["model"].items() if not k.endswith(_MEASURED))
-    return {"file": str(path), "step": ck.get("step"), "epoch": ck.get("epoch"),
+    info = {"file": str(path), "step": ck.get("step"), "epoch": ck.get("epoch"),
             "preset": ck["config"].get("preset"), "ablation": ck["config"].get("ablation"),
             "skeleton": ck.get("skeleton", {}).get("name"), "parameters": int(params),
             "feature_version": ck.get("feature_version"), "curriculum": ck.get("curriculum"),
             "best_val": ck.get("best_val"), "wall_time_s": ck.get("wall_time_s"), "machine": ck.get("machine")}
+    if ck.get("split"):
+        info["split"] = ", ".join(f"{sum(v == s for v in ck['split'].values())} {s}" for s in ("train", "val", "test"))
+    if ck.get("averaged_of"):  # a weight average: its step and run facts are its first input's
+        info["averaged_of"] = ", ".join(f"{d['source']} (step {d['step']}) x {d['weight']:g}"
+                                        for d in ck["averaged_of"])
+    if ck.get("slim_of"):
+        info["slim_of"] = f"{ck['slim_of']['source']} (step {ck['slim_of']['step']})"
+    return info
 
 
 def _source_name(path: Path) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -83,9 +84,15 @@ def test_average_and_slim_commands(pair):
     soup = load_checkpoint(tmp / "soup.pt")
     assert all(torch.equal(soup["model"][k], ref["model"][k]) for k in ref["model"])
 
+    info = json.loads(run_cli("info", tmp / "soup.pt", "--json").stdout)
+    assert info["averaged_of"] == f"a.pt (step {a['step']}) x 0.25, b.pt (step {b['step']}) x 0.75"
+    counts = [list(a["split"].values()).count(s) for s in ("train", "val", "test")]
+    assert info["split"] == "{} train, {} val, {} test".format(*counts) and min(counts) > 0
+
     r = run_cli("slim", tmp / "soup.pt", "-o", tmp / "soup-slim.pt")
     assert r.returncode == 0, r.stderr
     assert "optimizer" not in load_checkpoint(tmp / "soup-slim.pt")
+    assert json.loads(run_cli("info", tmp / "soup-slim.pt", "--json").stdout)["slim_of"] == f"soup.pt (step {a['step']})"
 
 
 def test_average_and_slim_commands_refuse_bad_input_in_one_line(pair):
