@@ -424,6 +424,10 @@ def test_control_augmentation_scales_the_factors_of_the_chosen_windows():
     assert out["local"] is batch["local"] and np.array_equal(batch["vfac"], vfac)  # input untouched
     with pytest.raises(KeydanceError, match="vfac_aug"):
         scale_factor_controls(batch, rng, 0.0, (1.0, 1.5))
+    limbs = scale_factor_controls(batch, np.random.default_rng(1), 0.25, (1.2, 1.6), limbs_only=True)
+    assert np.array_equal(limbs["gt_weight"], out["gt_weight"])  # the same windows, the same scales
+    assert np.array_equal(limbs["vfac"][..., 0], vfac[..., 0])  # the trunk's request stays as recorded
+    assert np.array_equal(limbs["vfac"][..., 1:], out["vfac"][..., 1:])
 
 
 def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():

@@ -33,10 +33,11 @@ def mirror_features(f: Features, skeleton: Skeleton) -> Features:
 
 
 def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator, share: float,
-                          scales: tuple[float, float]) -> dict[str, np.ndarray]:
+                          scales: tuple[float, float], limbs_only: bool = False) -> dict[str, np.ndarray]:
     """Control augmentation: about ``share`` of the windows of a batch get their velocity-factor
     control (frames 1..N; the keyframe's own factor at frame 0 stays) multiplied by a scale drawn
-    uniformly from ``scales``. No recorded motion moves that way on the same root path, so those
+    uniformly from ``scales``; with ``limbs_only`` the four limbs' factors only, the trunk's (mostly
+    the root path's own travel, which stays) left as recorded. No recorded motion moves that way on the same root path, so those
     windows keep only the losses that need no ground-truth in-between poses (the keyframes, the
     root path, consistency, L_vfac against the scaled control): ``gt_weight`` is 0 for them and 1
     for the others, read by ``keydance.losses.compute_losses``."""
@@ -49,6 +50,7 @@ def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator
     scale = np.where(chosen, rng.uniform(lo, hi, n), 1.0).astype(batch["vfac"].dtype)
     out = dict(batch)
     out["vfac"] = batch["vfac"].copy()
-    out["vfac"][:, 1:] *= scale[:, None, None]
+    parts = slice(1, None) if limbs_only else slice(None)  # part 0 is the trunk (skeleton.PART_NAMES)
+    out["vfac"][:, 1:, parts] *= scale[:, None, None]
     out["gt_weight"] = (~chosen).astype(np.float32)
     return out

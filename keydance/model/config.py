@@ -91,6 +91,7 @@ class TrainConfig:
     # the losses that need no ground-truth in-between poses. 0 = off (the paper's training).
     vfac_aug: float = 0.0
     vfac_aug_scale: tuple[float, float] = (1.0, 1.6)
+    vfac_aug_limbs: bool = False  # scale the four limbs' factors only, the trunk's left as recorded
     val_lengths: tuple[int, ...] = (10, 30, 50)
     val_stride: int = 25
     val_max_windows: int = 256
