@@ -36,11 +36,12 @@ def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator
                           scales: tuple[float, float], limbs_only: bool = False) -> dict[str, np.ndarray]:
     """Control augmentation: about ``share`` of the windows of a batch get their velocity-factor
     control (frames 1..N; the keyframe's own factor at frame 0 stays) multiplied by a scale drawn
-    uniformly from ``scales``; with ``limbs_only`` the four limbs' factors only, the trunk's (mostly
-    the root path's own travel, which stays) left as recorded. No recorded motion moves that way on the same root path, so those
-    windows keep only the losses that need no ground-truth in-between poses (the keyframes, the
-    root path, consistency, L_vfac against the scaled control): ``gt_weight`` is 0 for them and 1
-    for the others, read by ``keydance.losses.compute_losses``."""
+    uniformly from ``scales``; with ``limbs_only`` the four limbs' factors only, the trunk's
+    (mostly the root path's own travel, which stays) left as recorded. No recorded motion moves
+    that way on the same root path, so those windows keep only the losses that need no
+    ground-truth in-between poses (the keyframes, the root path, consistency, L_vfac against the
+    scaled control): ``gt_weight`` is 0 for them and 1 for the others, read by
+    ``keydance.losses.compute_losses``."""
     lo, hi = scales
     if not (0.0 < share <= 1.0 and 0.0 < lo <= hi):
         raise KeydanceError(f"train.vfac_aug must be in (0, 1] and train.vfac_aug_scale a range of "
