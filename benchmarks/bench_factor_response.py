@@ -36,8 +36,6 @@ SCALES = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
 
 def main() -> int:
     from keydance.checkpoint import load_checkpoint
-    from keydance.data.cache import find_clips
-    from keydance.evaluate.protocol import split_stems
     from keydance.skeleton import PART_NAMES
     from keydance.synthesis.pipeline import synthesize
 
@@ -68,8 +66,7 @@ def main() -> int:
             sys.exit("bench_factor_response: --window requested needs a network the numpy rollout runs "
                      "(Transformer controllers)")
         _window_of_requests_only()
-    names = split_stems(ck, args.split)
-    clips = [p for p in find_clips([args.data]) if (p.name if p.is_dir() else p.stem) in names]
+    clips = _split_clips(ck, args.data, args.split)
     if not clips:
         sys.exit(f"bench_factor_response: none of the checkpoint's {args.split} clips is in {args.data}")
     from keydance.io import load_motion
@@ -130,6 +127,15 @@ def main() -> int:
     return 0
 
 
+def _split_clips(ck: dict, data: str, split: str) -> list:
+    """The clips under ``data`` that the checkpoint assigns to ``split``."""
+    from keydance.data.cache import find_clips
+    from keydance.evaluate.protocol import split_stems
+
+    names = split_stems(ck, split)
+    return [p for p in find_clips([data]) if (p.name if p.is_dir() else p.stem) in names]
+
+
 def _clip_bootstrap(per_job: dict, clip_of_job: list, times: int) -> tuple[float, float]:
     """2.5th and 97.5th percentiles of the response slope over ``times`` resamplings of the clips
     with replacement (a clip's transitions go together: they share a dancer and a dance)."""
@@ -149,16 +155,12 @@ def _headroom(ck: dict, data: str, N: int) -> None:
     every 10 frames (those whose root moves at least 0.3 cm/frame), each part group's mean factor
     over its root's mean speed; the share of windows at 1.5 times the median of that ratio or more
     says how often a dancer moves that part 1.5 times as fast on a path of the same speed."""
-    from keydance.data.cache import find_clips
-    from keydance.evaluate.protocol import split_stems
     from keydance.io import load_motion
     from keydance.kinematics import velocity_factors_of
 
-    names = split_stems(ck, "train")
+    clips = _split_clips(ck, data, "train")
     ratios = {"trunk": [], "four limbs": []}
-    for p in find_clips([data]):
-        if (p.name if p.is_dir() else p.stem) not in names:
-            continue
+    for p in clips:
         m = load_motion(p)
         vf = velocity_factors_of(m.positions, m.skeleton)  # (T-1, 5): frames 1..T-1
         root = np.linalg.norm(np.diff(m.positions[:, m.skeleton.root_index], axis=0), axis=-1)
@@ -167,7 +169,7 @@ def _headroom(ck: dict, data: str, N: int) -> None:
             if speed >= 0.3:
                 ratios["trunk"].append(vf[k:k + N - 1, 0].mean() / speed)
                 ratios["four limbs"].append(vf[k:k + N - 1, 1:].mean() / speed)
-    print(f"\nheadroom on the {len(names)} training clips ({len(ratios['trunk'])} windows of N = {N}): "
+    print(f"\nheadroom on the {len(clips)} training clips ({len(ratios['trunk'])} windows of N = {N}): "
           "part factor / root speed")
     for name, r in ratios.items():
         r = np.asarray(r)

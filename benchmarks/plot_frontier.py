@@ -46,7 +46,7 @@ def read_candidates(text: str) -> list[dict]:
 
 def frontier(rows: list[dict]) -> list[dict]:
     """The rows that no other row beats in both: a lower (or equal) mean and a higher (or equal) response."""
-    return [r for r in rows if not any(o is not r and o["mean"] <= r["mean"] and o["response"] >= r["response"]
+    return [r for r in rows if not any(o["mean"] <= r["mean"] and o["response"] >= r["response"]
                                        and (o["mean"], o["response"]) != (r["mean"], r["response"]) for o in rows)]
 
 

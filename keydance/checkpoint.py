@@ -102,11 +102,15 @@ def checkpoint_info(path: str | os.PathLike) -> dict:
     if ck.get("split"):
         info["split"] = ", ".join(f"{sum(v == s for v in ck['split'].values())} {s}" for s in ("train", "val", "test"))
     if ck.get("averaged_of"):  # a weight average: its step and run facts are its first input's
-        info["averaged_of"] = ", ".join(f"{d['source']} (step {d['step']}) x {d['weight']:g}"
-                                        for d in ck["averaged_of"])
+        info["averaged_of"] = averaged_of_text(ck)
     if ck.get("slim_of"):
         info["slim_of"] = f"{ck['slim_of']['source']} (step {ck['slim_of']['step']})"
     return info
+
+
+def averaged_of_text(ck: dict) -> str:
+    """A weight average's inputs in one line: "SOURCE (step S) x W, ..."."""
+    return ", ".join(f"{d['source']} (step {d['step']}) x {d['weight']:g}" for d in ck["averaged_of"])
 
 
 def _source_name(path: Path) -> str:
@@ -118,6 +122,8 @@ def _source_name(path: Path) -> str:
 def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
     """A copy of a checkpoint for shipping: everything but the optimiser state (which only
     ``--resume`` needs), so the file is a third of the size."""
+    if Path(dst).resolve() == Path(src).resolve():
+        raise KeydanceError("the slim copy would overwrite its input; write it to a new file", dst)
     ck = load_checkpoint(src)
     ck = {k: v for k, v in ck.items() if k != "optimizer"}
     ck["slim_of"] = {"step": ck.get("step"), "source": _source_name(Path(src))}

@@ -55,18 +55,15 @@ def _plot_training(args) -> None:
 
 
 def _average(args) -> None:
-    from keydance.checkpoint import average_checkpoints
+    from keydance.checkpoint import average_checkpoints, averaged_of_text
 
     out = average_checkpoints(args.checkpoints, args.output, weights=args.weights)
-    parts = ", ".join(f"{d['source']} (step {d['step']}) x {d['weight']:g}" for d in out["averaged_of"])
-    print(f"{args.output}: the average of {parts}")
+    print(f"{args.output}: the average of {averaged_of_text(out)}")
 
 
 def _slim(args) -> None:
     from keydance.checkpoint import slim_checkpoint
 
-    if Path(args.output).resolve() == Path(args.checkpoint).resolve():
-        raise KeydanceError("the slim copy would overwrite its input; write it to a new file", args.output)
     ck = slim_checkpoint(args.checkpoint, args.output)
     print(f"{args.output}: step {ck.get('step')} of {Path(args.checkpoint).name}, without the optimiser state "
           f"({Path(args.output).stat().st_size / 1e6:.1f} MB)")
