@@ -40,10 +40,14 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
     vel = (((pred["vel"] - gt["vel"]) / model.vel_std) ** 2).flatten(2).mean(-1)
     if "gt_weight" in batch:
         # Control-augmented windows (data.augment.scale_factor_controls) have no recorded
-        # in-between poses; their root path and facing are still the recorded ones.
+        # in-between poses; their root path and facing are still the recorded ones, and their
+        # last frame, the keyframe k2, may keep its pose and contacts (arrival_weight).
         w = batch["gt_weight"]
         w = (w * (w.numel() / w.sum().clamp(min=1.0)))[:, None]
-        local, contacts, vel = local * w, contacts * w, vel * w
+        wf = w.expand(-1, N)
+        if "arrival_weight" in batch:
+            wf = torch.cat([wf[:, :-1], wf[:, -1:] + batch["arrival_weight"][:, None]], 1)
+        local, contacts, vel = local * wf, contacts * wf, vel * w
     rec = (
         local
         + (((pred["root"] - gt["root"]) / model.droot_std) ** 2).mean(-1) * 0.1

@@ -366,7 +366,8 @@ class TrainingLoop:
         length = int(min(length, self.data.sampler.lengths.max() - 1))
         arrays = self.data.sampler.sample(rng, tc.batch_size, length)
         if tc.vfac_aug:
-            arrays = scale_factor_controls(arrays, rng, tc.vfac_aug, tuple(tc.vfac_aug_scale), tc.vfac_aug_limbs)
+            arrays = scale_factor_controls(arrays, rng, tc.vfac_aug, tuple(tc.vfac_aug_scale), tc.vfac_aug_limbs,
+                                           tc.vfac_aug_arrival)
         batch = to_torch(arrays, dev)
         gen = torch.Generator(device=dev).manual_seed(int(rng.integers(2**62)))
         beta = self.family.beta(cfg, self.curriculum, p.epoch)

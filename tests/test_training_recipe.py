@@ -428,6 +428,22 @@ def test_control_augmentation_scales_the_factors_of_the_chosen_windows():
     assert np.array_equal(limbs["gt_weight"], out["gt_weight"])  # the same windows, the same scales
     assert np.array_equal(limbs["vfac"][..., 0], vfac[..., 0])  # the trunk's request stays as recorded
     assert np.array_equal(limbs["vfac"][..., 1:], out["vfac"][..., 1:])
+    assert "arrival_weight" not in out
+    arrive = scale_factor_controls(batch, np.random.default_rng(1), 0.25, (1.2, 1.6), arrival=5.0)
+    assert np.array_equal(arrive["arrival_weight"], np.where(chosen, 5.0, 0.0))
+    with pytest.raises(KeydanceError, match="vfac_aug_arrival"):
+        scale_factor_controls(batch, rng, 0.25, (1.2, 1.6), arrival=-1.0)
+
+
+def test_arrival_weight_needs_control_augmentation(tmp_path):
+    from keydance.errors import KeydanceError
+
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"train": {"vfac_aug_arrival": 5.0}}))
+    with pytest.raises(KeydanceError, match="vfac_aug_arrival .*needs train.vfac_aug"):
+        build_config("cpu", str(p))
+    p.write_text(json.dumps({"train": {"vfac_aug_arrival": 5.0, "vfac_aug": 0.25}}))
+    assert build_config("cpu", str(p)).train.vfac_aug_arrival == 5.0
 
 
 def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():
@@ -454,6 +470,19 @@ def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():
     assert all(float(a[k]) == pytest.approx(float(b[k]), rel=1e-6) for k in a)
     c = compute_losses(pred, moved, net, cfg, batch["bones"])
     assert float(c["rec"]) > float(plain["rec"]) * 1.05
+    # An arrival weight keeps the augmented window's keyframe k2 (frame N): the in-between frames
+    # still do not count, its last pose does, as that many recorded frames.
+    arrive = dict(gt_weight=w, arrival_weight=torch.tensor([0.0, 5.0, 0.0, 0.0]))
+    d = compute_losses(pred, dict(batch, **arrive), net, cfg, batch["bones"])
+    e = compute_losses(pred, dict(moved, **arrive), net, cfg, batch["bones"])
+    assert float(d["rec"]) == pytest.approx(float(e["rec"]), rel=1e-6)
+    assert float(d["rec"]) > float(a["rec"])
+    far = {k: v.clone() for k, v in batch.items()}
+    far["local"][1, N] += 50.0
+    f = compute_losses(pred, dict(far, **arrive), net, cfg, batch["bones"])
+    f0 = compute_losses(pred, dict(far, gt_weight=w), net, cfg, batch["bones"])
+    assert float(f["rec"]) > float(d["rec"]) * 1.05
+    assert float(f0["rec"]) == pytest.approx(float(a["rec"]), rel=1e-6)
 
 
 @needs_data

@@ -33,7 +33,8 @@ def mirror_features(f: Features, skeleton: Skeleton) -> Features:
 
 
 def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator, share: float,
-                          scales: tuple[float, float], limbs_only: bool = False) -> dict[str, np.ndarray]:
+                          scales: tuple[float, float], limbs_only: bool = False,
+                          arrival: float = 0.0) -> dict[str, np.ndarray]:
     """Control augmentation: about ``share`` of the windows of a batch get their velocity-factor
     control (frames 1..N; the keyframe's own factor at frame 0 stays) multiplied by a scale drawn
     uniformly from ``scales``; with ``limbs_only`` the four limbs' factors only, the trunk's
@@ -41,11 +42,15 @@ def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator
     that way on the same root path, so those windows keep only the losses that need no
     ground-truth in-between poses (the keyframes, the root path, consistency, L_vfac against the
     scaled control): ``gt_weight`` is 0 for them and 1 for the others, read by
-    ``keydance.losses.compute_losses``."""
+    ``keydance.losses.compute_losses``. Their last frame is the keyframe k2, a given pose:
+    ``arrival`` > 0 keeps its pose and contact reconstruction, weighted as that many recorded
+    frames (``arrival_weight``: ``arrival`` for the chosen windows, 0 for the others)."""
     lo, hi = scales
     if not (0.0 < share <= 1.0 and 0.0 < lo <= hi):
         raise KeydanceError(f"train.vfac_aug must be in (0, 1] and train.vfac_aug_scale a range of "
                             f"positive scales, got {share} and {scales}")
+    if not arrival >= 0.0:
+        raise KeydanceError(f"train.vfac_aug_arrival must be at least 0, got {arrival}")
     n = batch["vfac"].shape[0]
     chosen = rng.random(n) < share
     scale = np.where(chosen, rng.uniform(lo, hi, n), 1.0).astype(batch["vfac"].dtype)
@@ -54,4 +59,6 @@ def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator
     parts = slice(1, None) if limbs_only else slice(None)  # part 0 is the trunk (skeleton.PART_NAMES)
     out["vfac"][:, 1:, parts] *= scale[:, None, None]
     out["gt_weight"] = (~chosen).astype(np.float32)
+    if arrival:
+        out["arrival_weight"] = np.where(chosen, arrival, 0.0).astype(np.float32)
     return out

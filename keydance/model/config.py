@@ -92,6 +92,10 @@ class TrainConfig:
     vfac_aug: float = 0.0
     vfac_aug_scale: tuple[float, float] = (1.0, 1.6)
     vfac_aug_limbs: bool = False  # scale the four limbs' factors only, the trunk's left as recorded
+    # The control-augmented windows' last frame is the keyframe k2, a given pose: its pose and
+    # contact reconstruction stays, weighted as this many recorded frames (0 = dropped with the
+    # in-between frames). Under no_key_loss nothing else pulls those windows towards k2.
+    vfac_aug_arrival: float = 0.0
     val_lengths: tuple[int, ...] = (10, 30, 50)
     val_stride: int = 25
     val_max_windows: int = 256
@@ -200,4 +204,7 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
             setattr(cfg.model, ablation, True)
     if seed is not None:
         cfg.train.seed = seed
+    if cfg.train.vfac_aug_arrival and not cfg.train.vfac_aug:
+        raise KeydanceError("train.vfac_aug_arrival weighs the control-augmented windows' last frame, "
+                            "so it needs train.vfac_aug above 0", config_file)
     return cfg
