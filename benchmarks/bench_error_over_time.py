@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def main() -> int:
-    from bench_factor_response import _split_clips
+    from bench_factor_response import _split_clips, add_transition_args
 
     from keydance.checkpoint import load_checkpoint
     from keydance.io import load_motion
@@ -33,12 +33,7 @@ def main() -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoints", nargs="+")
-    ap.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "melody"))
-    ap.add_argument("--split", choices=("val", "test"), default="val")
-    ap.add_argument("--length", type=int, default=150)
-    ap.add_argument("--stride", type=int, default=100, help="frames between transition starts")
-    ap.add_argument("--per-clip", type=int, default=6, help="transitions per clip at most")
-    ap.add_argument("--follow", action="store_true", help="with the following step (default: network only)")
+    add_transition_args(ap, split="val", length=150, per_clip=6)
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     N, rows, names = args.length, [], []

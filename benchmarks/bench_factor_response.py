@@ -41,12 +41,7 @@ def main() -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default=str(REPO / "checkpoints" / "melody.pt"))
-    ap.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "melody"))
-    ap.add_argument("--split", choices=("val", "test"), default="test")
-    ap.add_argument("--length", type=int, default=50)
-    ap.add_argument("--stride", type=int, default=100, help="frames between transition starts")
-    ap.add_argument("--per-clip", type=int, default=4, help="transitions per clip at most")
-    ap.add_argument("--follow", action="store_true", help="with the following step (default: network only)")
+    add_transition_args(ap, split="test", length=50, per_clip=4)
     ap.add_argument("--bootstrap", type=int, default=0, metavar="B",
                     help="also print a 95%% interval of the slope from B resamplings of the clips (with replacement)")
     ap.add_argument("--headroom", action="store_true",
@@ -125,6 +120,17 @@ def main() -> int:
     if args.headroom:
         _headroom(ck, args.data, N)
     return 0
+
+
+def add_transition_args(ap: argparse.ArgumentParser, split: str, length: int, per_clip: int) -> None:
+    """The options that pick the held-out transitions (this script's and bench_error_over_time's):
+    clips of one split under --data, keyframes k and k + N every --stride frames, at most --per-clip."""
+    ap.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "melody"))
+    ap.add_argument("--split", choices=("val", "test"), default=split)
+    ap.add_argument("--length", type=int, default=length)
+    ap.add_argument("--stride", type=int, default=100, help="frames between transition starts")
+    ap.add_argument("--per-clip", type=int, default=per_clip, help="transitions per clip at most")
+    ap.add_argument("--follow", action="store_true", help="with the following step (default: network only)")
 
 
 def _split_clips(ck: dict, data: str, split: str) -> list:
