@@ -25,10 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def main() -> int:
-    from bench_factor_response import _split_clips, add_transition_args
+    from bench_factor_response import _split_clips, add_transition_args, transitions
 
     from keydance.checkpoint import load_checkpoint
-    from keydance.io import load_motion
     from keydance.synthesis.pipeline import synthesize
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -36,18 +35,17 @@ def main() -> int:
     add_transition_args(ap, split="val", length=150, per_clip=6)
     args = ap.parse_args()
     warnings.simplefilter("ignore")
-    N, rows, names = args.length, [], []
+    N, rows, names, motions = args.length, [], [], {}  # motions: each clip read once, for every checkpoint
     for path in args.checkpoints:
         ck = load_checkpoint(path)
         clips = _split_clips(ck, args.data, args.split)
         if not clips:
             sys.exit(f"bench_error_over_time: none of {path}'s {args.split} clips is in {args.data}")
+        _, jobs = transitions(clips, N, args.stride, args.per_clip, motions)
         per_frame = []
-        for p in clips:
-            pos = load_motion(p).positions
-            for k in list(range(0, pos.shape[0] - N - 1, args.stride))[: args.per_clip]:
-                r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], follow=args.follow)
-                per_frame.append(np.linalg.norm(r.candidates[0].positions - pos[k:k + N + 1], axis=-1).mean(-1))
+        for p, k in jobs:
+            r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], follow=args.follow)
+            per_frame.append(np.linalg.norm(r.candidates[0].positions - motions[p][k:k + N + 1], axis=-1).mean(-1))
         e = np.mean(per_frame, axis=0)[1:N]  # the in-between frames 1..N-1
         rows.append([float(t.mean()) for t in np.array_split(e, 10)])
         names.append(f"{path} ({len(per_frame)} transitions)")

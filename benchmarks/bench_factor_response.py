@@ -64,15 +64,8 @@ def main() -> int:
     clips = _split_clips(ck, args.data, args.split)
     if not clips:
         sys.exit(f"bench_factor_response: none of the checkpoint's {args.split} clips is in {args.data}")
-    from keydance.io import load_motion
-
     N = args.length
-    motions = {p: load_motion(p).positions for p in clips}  # (T, J, 3) cm, each clip read once
-    jobs = []
-    for p in clips:
-        T = motions[p].shape[0]
-        starts = list(range(0, T - N - 1, args.stride))[: args.per_clip]
-        jobs += [(p, k) for k in starts]
+    motions, jobs = transitions(clips, N, args.stride, args.per_clip)
     print(f"{args.checkpoint}: {len(jobs)} transitions of N = {N} on {len(clips)} {args.split} clips, "
           f"{'with' if args.follow else 'without'} the following step"
           + ("; the factor window holds requested factors only (diagnostic)" if args.window == "requested" else ""))
@@ -131,6 +124,21 @@ def add_transition_args(ap: argparse.ArgumentParser, split: str, length: int, pe
     ap.add_argument("--stride", type=int, default=100, help="frames between transition starts")
     ap.add_argument("--per-clip", type=int, default=per_clip, help="transitions per clip at most")
     ap.add_argument("--follow", action="store_true", help="with the following step (default: network only)")
+
+
+def transitions(clips: list, N: int, stride: int, per_clip: int, motions: dict | None = None) -> tuple[dict, list]:
+    """(motions, jobs): every clip's (T, J, 3) cm positions, read once (into ``motions`` when it is
+    given, so callers over several checkpoints read each clip once), and the (clip, k) starts of
+    the transitions k -> k + N, every ``stride`` frames, at most ``per_clip`` a clip."""
+    from keydance.io import load_motion
+
+    motions = {} if motions is None else motions
+    jobs = []
+    for p in clips:
+        if p not in motions:
+            motions[p] = load_motion(p).positions
+        jobs += [(p, k) for k in list(range(0, motions[p].shape[0] - N - 1, stride))[:per_clip]]
+    return motions, jobs
 
 
 def _split_clips(ck: dict, data: str, split: str) -> list:
