@@ -446,6 +446,24 @@ def test_arrival_weight_needs_control_augmentation(tmp_path):
     assert build_config("cpu", str(p)).train.vfac_aug_arrival == 5.0
 
 
+@pytest.mark.parametrize("train, match", [
+    ({"vfac_aug_limbs": True}, "vfac_aug_limbs .*needs train.vfac_aug"),
+    ({"vfac_aug": 1.5}, "vfac_aug must be in"),
+    ({"vfac_aug": 0.25, "vfac_aug_scale": [1.6, 1.2]}, "vfac_aug_scale a range"),
+    ({"vfac_aug": 0.25, "vfac_aug_scale": [0.0, 1.2]}, "vfac_aug_scale a range"),
+    ({"vfac_aug": 0.25, "vfac_aug_arrival": -1.0}, "vfac_aug_arrival must be at least 0"),
+])
+def test_bad_control_augmentation_is_refused_at_start_up(tmp_path, train, match):
+    """Refused by build_config, naming the config file, not at the first training step."""
+    from keydance.errors import KeydanceError
+
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"train": train}))
+    with pytest.raises(KeydanceError, match=match) as err:
+        build_config("cpu", str(p))
+    assert str(p) in str(err.value)
+
+
 def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():
     """A window with gt_weight 0 has no recorded in-between poses: changing them does not change
     any loss term; the same change in a weighted window does. Weights of all 1 give the plain loss."""

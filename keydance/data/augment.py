@@ -32,6 +32,28 @@ def mirror_features(f: Features, skeleton: Skeleton) -> Features:
     return Features(**{k: v.astype(np.float32) for k, v in m.as_dict().items()})
 
 
+def check_control_augmentation(share: float, scales, arrival: float = 0.0, limbs_only: bool = False,
+                               source=None) -> None:
+    """Refuse control-augmentation settings ``scale_factor_controls`` cannot use: ``share`` 0
+    is off, and then the limbs and arrival settings, which only qualify the augmented windows,
+    have nothing to act on. ``source`` (the config file) is named in the error."""
+    if share == 0:
+        for name, on in (("vfac_aug_limbs", limbs_only), ("vfac_aug_arrival", arrival)):
+            if on:
+                raise KeydanceError(f"train.{name} qualifies the control-augmented windows, "
+                                    "so it needs train.vfac_aug above 0", source)
+        return
+    try:
+        lo, hi = (float(v) for v in scales)
+    except (TypeError, ValueError):
+        lo = hi = float("nan")
+    if not (0.0 < share <= 1.0 and 0.0 < lo <= hi):
+        raise KeydanceError(f"train.vfac_aug must be in (0, 1] and train.vfac_aug_scale a range of "
+                            f"positive scales, got {share} and {scales}", source)
+    if not arrival >= 0.0:
+        raise KeydanceError(f"train.vfac_aug_arrival must be at least 0, got {arrival}", source)
+
+
 def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator, share: float,
                           scales: tuple[float, float], limbs_only: bool = False,
                           arrival: float = 0.0) -> dict[str, np.ndarray]:
@@ -45,12 +67,10 @@ def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator
     others, read by ``keydance.losses.compute_losses``. Their last frame is the keyframe k2, a given pose:
     ``arrival`` > 0 keeps its pose and contact reconstruction, weighted as that many recorded
     frames (``arrival_weight``: ``arrival`` for the chosen windows, 0 for the others)."""
+    if share == 0:
+        raise KeydanceError("train.vfac_aug is 0: no window to augment")
+    check_control_augmentation(share, scales, arrival)
     lo, hi = scales
-    if not (0.0 < share <= 1.0 and 0.0 < lo <= hi):
-        raise KeydanceError(f"train.vfac_aug must be in (0, 1] and train.vfac_aug_scale a range of "
-                            f"positive scales, got {share} and {scales}")
-    if not arrival >= 0.0:
-        raise KeydanceError(f"train.vfac_aug_arrival must be at least 0, got {arrival}")
     n = batch["vfac"].shape[0]
     chosen = rng.random(n) < share
     scale = np.where(chosen, rng.uniform(lo, hi, n), 1.0).astype(batch["vfac"].dtype)

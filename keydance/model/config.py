@@ -204,7 +204,8 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
             setattr(cfg.model, ablation, True)
     if seed is not None:
         cfg.train.seed = seed
-    if cfg.train.vfac_aug_arrival and not cfg.train.vfac_aug:
-        raise KeydanceError("train.vfac_aug_arrival weighs the control-augmented windows' last frame, "
-                            "so it needs train.vfac_aug above 0", config_file)
+    from keydance.data.augment import check_control_augmentation
+
+    tc = cfg.train
+    check_control_augmentation(tc.vfac_aug, tc.vfac_aug_scale, tc.vfac_aug_arrival, tc.vfac_aug_limbs, config_file)
     return cfg
