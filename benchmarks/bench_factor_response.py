@@ -14,7 +14,8 @@ over all five parts, then part by part and over the four limbs alone (velocity f
 velocities, so the trunk's is mostly the given root path's own travel, which the scale leaves
 as it is). The reference line is the slope of a follower that meets each part's mean request,
 but never less than the root's own mean speed over the transition: what the request leaves
-possible on an unchanged path, read that way (a reading, not a bound). The acceleration column
+possible on an unchanged path, read that way (a reading, not a bound); a second line leaves the
+trunk at its recorded speed and lets only the four limbs follow. The acceleration column
 (mean |second difference| of every joint's position over the in-between frames, cm/frame^2; the
 recorded motion's on the same transitions beside it) tells larger movements from jitter: the
 recorded motion played s times as fast has s times its factors and s^2 times its acceleration,
@@ -73,9 +74,9 @@ def main() -> int:
     print(f"recorded motion on these transitions: acceleration {rec_acc:.3f} cm/frame^2")
     print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested | acceleration (cm/frame^2) |")
     print("| --- | --- | --- | --- | --- |")
-    rows, parts, floored, per_job = {}, {}, {}, {}
+    rows, parts, floored, trunk_kept, per_job = {}, {}, {}, {}, {}
     for s in SCALES:
-        req, gen, acc, flo = [], [], [], []
+        req, gen, acc, flo, pinned = [], [], [], [], []
         for p, k in jobs:
             r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], velocity_scale=s, follow=args.follow)
             requested = r.target_factors[1:N].mean(axis=0)  # (5,)
@@ -84,10 +85,12 @@ def main() -> int:
             acc.append(_acceleration(r.candidates[0].positions))
             root_speed = np.linalg.norm(np.diff(r.trajectory[:N], axis=0), axis=-1)  # frames 1..N-1
             flo.append(np.maximum(requested, root_speed.mean()))
+            pinned.append(np.concatenate([requested[:1] / s, flo[-1][1:]]))
         parts[s] = (np.mean(req, axis=0), np.mean(gen, axis=0))  # (5,) each: per part
         per_job[s] = (np.mean(req, axis=1), np.mean(gen, axis=1))  # (jobs,) each: over the parts
         rows[s] = (float(parts[s][0].mean()), float(parts[s][1].mean()))
         floored[s] = float(np.mean(flo))
+        trunk_kept[s] = float(np.mean(pinned))
         print(f"| {s:g} | {rows[s][0]:.2f} | {rows[s][1]:.2f} | {rows[s][1] / rows[s][0]:.2f} "
               f"| {np.mean(acc):.3f} |", flush=True)
     slope = (rows[1.5][1] - rows[0.5][1]) / (rows[1.5][0] - rows[0.5][0])
@@ -99,6 +102,9 @@ def main() -> int:
     print(f"reference: a follower that meets every request but never moves a part slower on average than the "
           f"given root path travels (over each transition) scores {ref:.2f} "
           f"({floored[0.5]:.2f} / {floored[1.5]:.2f} cm/frame at 0.5 / 1.5); a reading, not a bound")
+    kept = (trunk_kept[1.5] - trunk_kept[0.5]) / (rows[1.5][0] - rows[0.5][0])
+    print(f"  the same follower with the trunk at its recorded speed (its factor is mostly the root path's travel, "
+          f"which the scale leaves as it is) scores {kept:.2f}")
     print("\n| part | requested at 0.5 / 1.0 / 1.5 | generated at 0.5 / 1.0 / 1.5 | slope |")
     print("| --- | --- | --- | --- |")
     for i, name in enumerate(PART_NAMES):
