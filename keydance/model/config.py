@@ -12,6 +12,7 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from keydance.data.augment import check_control_augmentation
 from keydance.errors import KeydanceError
 
 ABLATIONS = ("one_lstm", "condition_fc", "one_decoder", "no_vfac", "no_key_loss")
@@ -204,8 +205,6 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
             setattr(cfg.model, ablation, True)
     if seed is not None:
         cfg.train.seed = seed
-    from keydance.data.augment import check_control_augmentation
-
     tc = cfg.train
     check_control_augmentation(tc.vfac_aug, tc.vfac_aug_scale, tc.vfac_aug_arrival, tc.vfac_aug_limbs, config_file)
     return cfg
