@@ -14,7 +14,7 @@ from keydance.checkpoint import load_checkpoint
 from keydance.data.cache import read_index, split_clips
 from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, build_config, use_reference_step
-from keydance.model.config import ModelConfig, TrainConfig, _apply
+from keydance.model.config import ModelConfig, TrainConfig, apply_overrides
 from keydance.skeleton import get_skeleton
 
 CLIPS = ("DANCE_C_4", "DANCE_W_1", "DANCE_R_2", "DANCE_W_2", "DANCE_W_3")
@@ -61,7 +61,7 @@ def test_training_never_sees_the_test_clips(cache5, tmp_path, monkeypatch):
     monkeypatch.setattr(train_mod, "WindowSampler", sampler)
     monkeypatch.setattr(train_mod, "validation_windows", windows)
     cfg = build_config("cpu")
-    _apply(cfg, TINY, "config")
+    apply_overrides(cfg, TINY)
     train_mod.train(cfg, [str(cache5)], str(tmp_path / "run"), max_steps=2, progress=False)
     assert sorted(seen["train"]) == sorted(n for n, s in split.items() if s == "train")
     assert seen["val"] == [n for n, s in split.items() if s == "val"]
@@ -462,6 +462,53 @@ def test_bad_control_augmentation_is_refused_at_start_up(tmp_path, train, match)
     with pytest.raises(KeydanceError, match=match) as err:
         build_config("cpu", str(p))
     assert str(p) in str(err.value)
+
+
+@pytest.mark.parametrize("overrides, match", [
+    ({"train": {"vfac_aug": "0.25"}}, r"train.vfac_aug must be a number, not '0.25'"),
+    ({"train": {"vfac_aug_arrival": "25"}}, r"train.vfac_aug_arrival must be a number"),
+    ({"train": {"steps": 1.5}}, r"train.steps must be a whole number, not 1.5"),
+    ({"train": {"compile": 1}}, r"train.compile must be true or false, not 1"),
+    ({"train": {"lr": True}}, r"train.lr must be a number, not True"),
+    ({"train": {"lr_schedule": 2}}, r"train.lr_schedule must be a string"),
+    ({"train": {"vfac_aug_scale": [1.2]}}, r"train.vfac_aug_scale must be a list of 2 values"),
+    ({"train": {"vfac_aug_scale": 1.2}}, r"train.vfac_aug_scale must be a list, not 1.2"),
+    ({"train": {"tempo": [1.25, "x"]}}, r"train.tempo\[1\] must be a number, not 'x'"),
+    ({"model": {"enc_hidden": [256, 128.5]}}, r"model.enc_hidden\[1\] must be a whole number"),
+    ({"train": {"nope": 1}}, r"unknown config key train.nope"),
+    ({"loss": 3}, r"config loss must be a table"),
+])
+def test_config_values_of_the_wrong_type_are_refused_naming_the_file(tmp_path, overrides, match):
+    from keydance.errors import KeydanceError
+
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(overrides))
+    with pytest.raises(KeydanceError, match=match) as err:
+        build_config("cpu", str(p))
+    assert str(err.value).startswith(f"{p}: ")
+
+
+def test_config_values_are_taken_as_their_fields_types(tmp_path):
+    """A whole number where a float is expected is that float, a list where a tuple is that tuple;
+    a config read back from a checkpoint (``to_dict``) is the same config."""
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"train": {"lr": 1, "vfac_aug": 0.25, "vfac_aug_scale": [1, 2], "tempo": [1.25]},
+                             "model": {"enc_hidden": [64, 32]}}))
+    cfg = build_config("cpu", str(p))
+    assert cfg.train.lr == 1.0 and isinstance(cfg.train.lr, float)
+    assert cfg.train.vfac_aug_scale == (1.0, 2.0) and all(isinstance(x, float) for x in cfg.train.vfac_aug_scale)
+    assert cfg.train.tempo == (1.25,) and cfg.model.enc_hidden == (64, 32)
+    assert type(cfg).from_dict(cfg.to_dict()) == cfg
+
+
+@needs_data
+def test_cli_refuses_a_config_value_of_the_wrong_type(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"train": {"vfac_aug": "0.25"}}))
+    r = run_cli("train", "--preset", "cpu", "--config", bad, "--data", MELODY, "--out", tmp_path / "run")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip() == f"keydance: error: {bad}: config train.vfac_aug must be a number, not '0.25'"
+    assert not (tmp_path / "run").exists()
 
 
 def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():

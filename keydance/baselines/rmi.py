@@ -25,7 +25,7 @@ from torch import nn
 
 from keydance.errors import KeydanceError
 from keydance.synthesis.inference import model_predict_fn
-from keydance.model.config import TrainConfig, _apply, read_overrides
+from keydance.model.config import TrainConfig, apply_overrides, read_overrides
 from keydance.model.config import preset as _main_preset
 from keydance.model.layers import POSE_STATS, CanonicalNet, mlp, scheduled_sampling
 from keydance.model.layout import rmi_out
@@ -83,7 +83,7 @@ class RMIConfig:
         if d.get("kind", KIND) != KIND:
             raise KeydanceError(f"not an RMI config (kind {d.get('kind')!r})")
         cfg = cls()
-        _apply(cfg, d, "config")
+        apply_overrides(cfg, d)
         return cfg
 
 
@@ -112,7 +112,7 @@ def build_rmi_config(preset_name: str = "cpu", config_file: str | None = None,
         data = read_overrides(config_file)
         if data.get("kind", KIND) != KIND:
             raise KeydanceError("config kind must be 'rmi'", config_file)
-        _apply(cfg, data, "config")
+        apply_overrides(cfg, data, config_file)
     if seed is not None:
         cfg.train.seed = seed
     return cfg

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import types
+import typing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -125,7 +128,7 @@ class RunConfig:
     @classmethod
     def from_dict(cls, d: dict) -> RunConfig:
         cfg = cls()
-        _apply(cfg, d, "config")
+        apply_overrides(cfg, d)
         return cfg
 
 
@@ -149,21 +152,60 @@ def preset(name: str) -> RunConfig:
     raise KeydanceError(f"unknown preset {name!r}; choose cpu or paper")
 
 
+def apply_overrides(obj, updates: dict, path: str | os.PathLike | None = None) -> None:
+    """Set dataclass fields from a nested dict of overrides.
+
+    Unknown keys and values of the wrong type are refused in one line that names the key (and
+    ``path``, the file they came from); an int is taken where a float is expected, a list where
+    a tuple is.
+    """
+    try:
+        _apply(obj, updates, "")
+    except KeydanceError as err:
+        raise KeydanceError(err.message, path) from None
+
+
 def _apply(obj, updates: dict, where: str) -> None:
-    """Set dataclass fields from a nested dict, rejecting unknown keys."""
-    names = {f.name: f for f in dataclasses.fields(obj)}
+    hints = typing.get_type_hints(type(obj))
+    names = {f.name for f in dataclasses.fields(obj)}
     for key, value in updates.items():
+        name = f"{where}.{key}" if where else str(key)
         if key not in names:
-            raise KeydanceError(f"unknown config key {where}.{key}")
+            raise KeydanceError(f"unknown config key {name}")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
-                raise KeydanceError(f"config {where}.{key} must be a table")
-            _apply(current, value, f"{where}.{key}")
+                raise KeydanceError(f"config {name} must be a table")
+            _apply(current, value, name)
         else:
-            if isinstance(current, tuple) and isinstance(value, list):
-                value = tuple(value)
-            setattr(obj, key, value)
+            setattr(obj, key, _typed(value, hints[key], name))
+
+
+_KINDS = {bool: "true or false", int: "a whole number", float: "a number", str: "a string"}
+
+
+def _typed(value, hint, name: str):
+    """``value`` as a field of type ``hint`` (bool, int, float, str, optionals and tuples of them)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise KeydanceError(f"config {name} must be a list, not {value!r}")
+        kinds = args[:1] * len(value) if len(args) == 2 and args[1] is Ellipsis else args
+        if len(kinds) != len(value):
+            raise KeydanceError(f"config {name} must be a list of {len(kinds)} values, not {list(value)!r}")
+        return tuple(_typed(v, k, f"{name}[{i}]") for i, (v, k) in enumerate(zip(value, kinds)))
+    if origin in (types.UnionType, typing.Union):
+        if value is None and type(None) in args:
+            return None
+        hint = next(a for a in args if a is not type(None))
+    if hint not in _KINDS:
+        return value
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    ok = {bool: isinstance(value, bool), int: number and isinstance(value, int), float: number,
+          str: isinstance(value, str)}[hint]
+    if not ok:
+        raise KeydanceError(f"config {name} must be {_KINDS[hint]}, not {value!r}")
+    return float(value) if hint is float else value
 
 
 def read_overrides(config_file: str) -> dict:
@@ -194,7 +236,7 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
                  seed: int | None = None) -> RunConfig:
     cfg = preset(preset_name)
     if config_file:
-        _apply(cfg, read_overrides(config_file), "config")
+        apply_overrides(cfg, read_overrides(config_file), config_file)
     if ablation:
         if ablation not in ABLATIONS:
             raise KeydanceError(f"unknown ablation {ablation!r}; choose from {', '.join(ABLATIONS)}")
