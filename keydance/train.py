@@ -27,6 +27,7 @@ from keydance.checkpoint import load_checkpoint, save_checkpoint
 from keydance.curriculum import Curriculum
 from keydance.data.cache import load_clips, prepare, read_index
 from keydance.data.augment import scale_factor_controls
+from keydance.distil import FollowTeacher
 from keydance.data.windows import WindowSampler, to_torch, window_stats
 from keydance.errors import KeydanceError
 from keydance.features import FEATURE_VERSION
@@ -291,6 +292,8 @@ class TrainingLoop:
         self.t0 = self.t_rate = time.time()  # start of this process's training; of the current rate count
         self.frames_done = 0
         self.bar = None  # the progress bar (rank 0, when asked for)
+        teacher = getattr(tc, "vfac_teacher", "")
+        self.teacher = FollowTeacher(teacher, data.skeleton, dist.device) if teacher else None
 
     def checkpoint(self) -> dict:
         """Everything a checkpoint holds: weights, optimiser, config, skeleton, progress,
@@ -368,6 +371,8 @@ class TrainingLoop:
         if tc.vfac_aug:
             arrays = scale_factor_controls(arrays, rng, tc.vfac_aug, tuple(tc.vfac_aug_scale), tc.vfac_aug_limbs,
                                            tc.vfac_aug_arrival)
+            if self.teacher is not None:
+                arrays = self.teacher(arrays, arrays["gt_weight"] == 0)
         batch = to_torch(arrays, dev)
         gen = torch.Generator(device=dev).manual_seed(int(rng.integers(2**62)))
         beta = self.family.beta(cfg, self.curriculum, p.epoch)

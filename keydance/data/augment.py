@@ -33,12 +33,17 @@ def mirror_features(f: Features, skeleton: Skeleton) -> Features:
 
 
 def check_control_augmentation(share: float, scales, arrival: float = 0.0, limbs_only: bool = False,
-                               source=None) -> None:
+                               source=None, teacher: str = "") -> None:
     """Refuse control-augmentation settings ``scale_factor_controls`` cannot use: ``share`` 0
-    is off, and then the limbs and arrival settings, which only qualify the augmented windows,
-    have nothing to act on. ``source`` (the config file) is named in the error."""
+    is off, and then the limbs, arrival and teacher settings, which only qualify the augmented
+    windows, have nothing to act on; a teacher gives every frame of those windows a target, so
+    an arrival weight has nothing left to keep. ``source`` (the config file) is named in the error."""
+    if teacher and arrival:
+        raise KeydanceError("train.vfac_aug_arrival keeps the last frame of windows that have no pose "
+                            "target; with train.vfac_teacher every frame has one, so set it to 0", source)
     if share == 0:
-        for name, on in (("vfac_aug_limbs", limbs_only), ("vfac_aug_arrival", arrival)):
+        for name, on in (("vfac_aug_limbs", limbs_only), ("vfac_aug_arrival", arrival),
+                         ("vfac_teacher", teacher)):
             if on:
                 raise KeydanceError(f"train.{name} qualifies the control-augmented windows, "
                                     "so it needs train.vfac_aug above 0", source)

@@ -100,6 +100,10 @@ class TrainConfig:
     # contact reconstruction stays, weighted as this many recorded frames (0 = dropped with the
     # in-between frames). Under no_key_loss nothing else pulls those windows towards k2.
     vfac_aug_arrival: float = 0.0
+    # A checkpoint whose network, followed by the following step, gives the control-augmented
+    # windows pose targets that meet their scaled request (keydance.distil), so they keep their
+    # whole L_rec; "" = none (the windows drop their pose terms).
+    vfac_teacher: str = ""
     val_lengths: tuple[int, ...] = (10, 30, 50)
     val_stride: int = 25
     val_max_windows: int = 256
@@ -248,5 +252,6 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
     if seed is not None:
         cfg.train.seed = seed
     tc = cfg.train
-    check_control_augmentation(tc.vfac_aug, tc.vfac_aug_scale, tc.vfac_aug_arrival, tc.vfac_aug_limbs, config_file)
+    check_control_augmentation(tc.vfac_aug, tc.vfac_aug_scale, tc.vfac_aug_arrival, tc.vfac_aug_limbs, config_file,
+                               teacher=tc.vfac_teacher)
     return cfg

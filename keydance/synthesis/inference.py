@@ -85,28 +85,38 @@ def generate(net, reqs: list[Request], skeleton: Skeleton, batch_size: int = 256
         for s in range(0, len(ids), batch_size):
             chunk = ids[s:s + batch_size]
             world = request_arrays([reqs[i] for i in chunk], skeleton)
-            arr = canonical(world)
-            if len(chunk) <= rollout.MAX_BATCH and str(device) == "cpu" and rollout.supported(net):
-                pred = rollout.rollout_for(net)(to_torch(arr, device)).astype(np.float64)  # (B, N, J, 3)
-            else:
-                pred = net(to_torch(arr, device))["positions"].double().cpu().numpy()
+            pred = network_positions(net, canonical(world), device)
             o1 = world["facing"][:, 0]
             r1 = world["root"][:, 0].copy()
             r1[:, 1] = 0.0
             pos = rotate_y(pred, np.broadcast_to(o1[:, None], pred.shape[:2])) + r1[:, None, None]
-            # The network ends near keyframe k2, not on it; spread what is left over the whole
-            # transition (weight (t-k1)/N) so that k2 is met exactly without a jump at the end.
-            key2 = np.stack([reqs[i].key2 for i in chunk])
-            ramp = np.arange(1, N + 1, dtype=np.float64) / N
-            pos = pos + ramp[None, :, None, None] * (key2 - pos[:, -1])[:, None]
-            key1 = np.stack([reqs[i].key1 for i in chunk])
-            pos = np.concatenate([key1[:, None], pos], 1)
-            pos[:, -1] = key2  # exact, not merely within rounding
+            pos = land_on_keys(pos, np.stack([reqs[i].key1 for i in chunk]), np.stack([reqs[i].key2 for i in chunk]))
             if follow:
                 pos = follow_factors(pos, world["vfac"][:, 1:], skeleton)
             for b, i in enumerate(chunk):
                 results[i] = pos[b]
     return results  # type: ignore[return-value]
+
+
+def network_positions(net, arrays: dict[str, np.ndarray], device="cpu") -> np.ndarray:
+    """The network's global positions (B, N, J, 3) float64 of frames k1+1..k2 for canonical
+    (B, N+1, ...) arrays (eval mode, no gradient): the numpy rollout at small CPU batches."""
+    with torch.inference_mode():
+        if len(arrays["root"]) <= rollout.MAX_BATCH and str(device) == "cpu" and rollout.supported(net):
+            return rollout.rollout_for(net)(to_torch(arrays, device)).astype(np.float64)
+        return net(to_torch(arrays, device))["positions"].double().cpu().numpy()
+
+
+def land_on_keys(pred: np.ndarray, key1: np.ndarray, key2: np.ndarray) -> np.ndarray:
+    """(B, N, J, 3) network frames k1+1..k2 and the (B, J, 3) keyframes -> (B, N+1, J, 3) frames
+    k1..k2. The network ends near keyframe k2, not on it; what is left is spread over the whole
+    transition (weight (t-k1)/N) so that k2 is met exactly without a jump at the end."""
+    N = pred.shape[1]
+    ramp = np.arange(1, N + 1, dtype=np.float64) / N
+    pos = pred + ramp[None, :, None, None] * (key2 - pred[:, -1])[:, None]
+    pos = np.concatenate([key1[:, None], pos], 1)
+    pos[:, -1] = key2  # exact, not merely within rounding
+    return pos
 
 
 def requests_from_motion(positions: np.ndarray, feats, k1s, N: int) -> list[Request]:
