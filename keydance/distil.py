@@ -58,7 +58,9 @@ class FollowTeacher:
 
     def __call__(self, arrays: dict[str, np.ndarray], chosen: np.ndarray) -> dict[str, np.ndarray]:
         """The batch with the ``chosen`` windows' TARGETS (frames 1..N) replaced by the teacher's
-        motion and every window's ``gt_weight`` 1 (all windows keep their whole L_rec)."""
+        motion and every window's ``gt_weight`` 1 (all windows keep their whole L_rec). The
+        contacts are ``compute_features``' rule on the window alone: feet near their lowest height
+        over its N+1 frames, where the recorded ones are measured over the whole clip."""
         out = dict(arrays)
         out["gt_weight"] = np.ones(len(arrays["root"]), np.float32)
         idx = np.flatnonzero(chosen)
