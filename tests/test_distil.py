@@ -10,7 +10,7 @@ import pytest
 import torch
 from conftest import needs_data, run_cli
 from test_train import TINY
-from test_training_recipe import cache5  # noqa: F401  (a module fixture: five melody clips, split)
+from test_training_recipe import cache5, trained_and_resumed_exactly  # noqa: F401  (cache5: a module fixture)
 
 from keydance.checkpoint import load_checkpoint
 from keydance.data.augment import scale_factor_controls
@@ -20,7 +20,6 @@ from keydance.distil import TARGETS, FollowTeacher
 from keydance.errors import KeydanceError
 from keydance.features import compute_features, positions_from_features
 from keydance.kinematics import velocity_factors
-from keydance.model import build_config
 from keydance.skeleton import get_skeleton
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "melody.pt"
@@ -91,18 +90,6 @@ def test_a_teacher_of_another_skeleton_is_refused_naming_it():
     assert str(cyprus) in str(err.value)
 
 
-@pytest.mark.parametrize("train, match", [
-    ({"vfac_teacher": "t.pt"}, "vfac_teacher qualifies .*needs train.vfac_aug"),
-    ({"vfac_aug": 0.25, "vfac_aug_arrival": 5.0, "vfac_teacher": "t.pt"}, "vfac_aug_arrival keeps .* set it to 0"),
-])
-def test_teacher_settings_it_cannot_use_are_refused_at_start_up(tmp_path, train, match):
-    p = tmp_path / "c.json"
-    p.write_text(json.dumps({"train": train}))
-    with pytest.raises(KeydanceError, match=match) as err:
-        build_config("cpu", str(p))
-    assert str(p) in str(err.value)
-
-
 def _config(tmp_path, name, teacher=""):
     train = dict(TINY["train"], vfac_aug=0.5, vfac_aug_scale=[0.6, 1.5])
     if teacher:
@@ -114,15 +101,8 @@ def _config(tmp_path, name, teacher=""):
 
 @needs_data
 def test_training_with_a_teacher_runs_resumes_exactly_and_differs(cache5, tmp_path):  # noqa: F811
-    taught = _config(tmp_path, "taught.json", str(SHIPPED))
-    base = ("train", "--preset", "cpu", "--config", taught, "--quiet", "--threads", "1", "--data", cache5)
-    assert run_cli(*base, "--out", tmp_path / "a", "--max-steps", "4").returncode == 0
-    assert run_cli(*base, "--out", tmp_path / "b", "--max-steps", "2").returncode == 0
-    r = run_cli(*base, "--out", tmp_path / "b", "--max-steps", "4", "--resume")
-    assert r.returncode == 0, r.stderr
-    a, b = (load_checkpoint(tmp_path / x / "checkpoint-last.pt") for x in "ab")
+    a = trained_and_resumed_exactly(_config(tmp_path, "taught.json", str(SHIPPED)), cache5, tmp_path)
     assert a["config"]["train"]["vfac_teacher"] == str(SHIPPED)
-    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
     plain = _config(tmp_path, "plain.json")
     r = run_cli("train", "--preset", "cpu", "--config", plain, "--quiet", "--threads", "1", "--data", cache5,
                 "--out", tmp_path / "c", "--max-steps", "4")

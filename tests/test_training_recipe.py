@@ -452,6 +452,8 @@ def test_arrival_weight_needs_control_augmentation(tmp_path):
     ({"vfac_aug": 0.25, "vfac_aug_scale": [1.6, 1.2]}, "vfac_aug_scale a range"),
     ({"vfac_aug": 0.25, "vfac_aug_scale": [0.0, 1.2]}, "vfac_aug_scale a range"),
     ({"vfac_aug": 0.25, "vfac_aug_arrival": -1.0}, "vfac_aug_arrival must be at least 0"),
+    ({"vfac_teacher": "t.pt"}, "vfac_teacher qualifies .*needs train.vfac_aug"),
+    ({"vfac_aug": 0.25, "vfac_aug_arrival": 5.0, "vfac_teacher": "t.pt"}, "vfac_aug_arrival keeps .* set it to 0"),
 ])
 def test_bad_control_augmentation_is_refused_at_start_up(tmp_path, train, match):
     """Refused by build_config, naming the config file, not at the first training step."""
@@ -550,19 +552,26 @@ def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():
     assert float(f0["rec"]) == pytest.approx(float(a["rec"]), rel=1e-6)
 
 
-@needs_data
-def test_control_augmented_training_runs_and_resumes_exactly(cache5, tmp_path, tiny_config_path):
-    cfg = dict(TINY, train=dict(TINY["train"], vfac_aug=0.5, vfac_aug_scale=[1.1, 1.5]))
-    p = tmp_path / "aug.json"
-    p.write_text(json.dumps(cfg))
-    base = ("train", "--preset", "cpu", "--config", p, "--quiet", "--threads", "1", "--data", cache5)
+def trained_and_resumed_exactly(config, data, tmp_path) -> dict:
+    """Train ``config`` 4 steps in one run (tmp_path/a) and 2 + 2 with --resume (tmp_path/b);
+    assert both end on the same weights; return the first run's last checkpoint."""
+    base = ("train", "--preset", "cpu", "--config", config, "--quiet", "--threads", "1", "--data", data)
     assert run_cli(*base, "--out", tmp_path / "a", "--max-steps", "4").returncode == 0
     assert run_cli(*base, "--out", tmp_path / "b", "--max-steps", "2").returncode == 0
     r = run_cli(*base, "--out", tmp_path / "b", "--max-steps", "4", "--resume")
     assert r.returncode == 0, r.stderr
     a, b = (load_checkpoint(tmp_path / x / "checkpoint-last.pt") for x in "ab")
-    assert a["config"]["train"]["vfac_aug"] == 0.5
     assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    return a
+
+
+@needs_data
+def test_control_augmented_training_runs_and_resumes_exactly(cache5, tmp_path, tiny_config_path):
+    cfg = dict(TINY, train=dict(TINY["train"], vfac_aug=0.5, vfac_aug_scale=[1.1, 1.5]))
+    p = tmp_path / "aug.json"
+    p.write_text(json.dumps(cfg))
+    a = trained_and_resumed_exactly(p, cache5, tmp_path)
+    assert a["config"]["train"]["vfac_aug"] == 0.5
     plain = tmp_path / "plain"
     assert run_cli("train", "--preset", "cpu", "--config", tiny_config_path, "--quiet", "--threads", "1",
                    "--data", cache5, "--out", plain, "--max-steps", "4").returncode == 0
