@@ -101,8 +101,8 @@ LAYERS = [
     ["keydance.model"],
     ["keydance.losses"],
     ["keydance.checkpoint", "keydance.curriculum", "keydance.runs", "keydance.validation"],
-    ["keydance.train"],
     ["keydance.synthesis"],
+    ["keydance.distil", "keydance.train"],  # training's teacher runs inference and the following step
     ["keydance.baselines"],
     ["keydance.evaluate"],
     ["keydance.render"],
