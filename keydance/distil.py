@@ -58,7 +58,8 @@ class FollowTeacher:
 
     def __call__(self, arrays: dict[str, np.ndarray], chosen: np.ndarray) -> dict[str, np.ndarray]:
         """The batch with the ``chosen`` windows' TARGETS (frames 1..N) replaced by the teacher's
-        motion and every window's ``gt_weight`` 1 (all windows keep their whole L_rec). The
+        motion and every window's ``gt_weight`` 1 (all windows keep their whole L_rec; an
+        ``arrival_weight`` stays, weighing the chosen windows' keyframe k2 more). The
         contacts are ``compute_features``' rule on the window alone: feet near their lowest height
         over its N+1 frames, where the recorded ones are measured over the whole clip."""
         out = dict(arrays)

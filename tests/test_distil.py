@@ -78,9 +78,11 @@ def test_teacher_targets_meet_the_scaled_request_and_leave_other_windows_alone(w
 @needs_data
 def test_no_window_chosen_changes_nothing_but_the_weights(windows):
     skel, batch = windows
-    out = FollowTeacher(str(SHIPPED), skel)(batch, np.zeros(12, bool))
+    arrival = np.where(batch["gt_weight"] == 0, 25.0, 0.0).astype(np.float32)
+    out = FollowTeacher(str(SHIPPED), skel)(dict(batch, arrival_weight=arrival), np.zeros(12, bool))
     assert all(np.array_equal(out[k], batch[k]) for k in TARGETS)
     assert np.array_equal(out["gt_weight"], np.ones(12, np.float32))
+    assert np.array_equal(out["arrival_weight"], arrival)  # keyframe k2 still weighs more where asked
 
 
 def test_a_teacher_of_another_skeleton_is_refused_naming_it():

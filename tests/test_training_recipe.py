@@ -453,7 +453,6 @@ def test_arrival_weight_needs_control_augmentation(tmp_path):
     ({"vfac_aug": 0.25, "vfac_aug_scale": [0.0, 1.2]}, "vfac_aug_scale a range"),
     ({"vfac_aug": 0.25, "vfac_aug_arrival": -1.0}, "vfac_aug_arrival must be at least 0"),
     ({"vfac_teacher": "t.pt"}, "vfac_teacher qualifies .*needs train.vfac_aug"),
-    ({"vfac_aug": 0.25, "vfac_aug_arrival": 5.0, "vfac_teacher": "t.pt"}, "vfac_aug_arrival keeps .* set it to 0"),
 ])
 def test_bad_control_augmentation_is_refused_at_start_up(tmp_path, train, match):
     """Refused by build_config, naming the config file, not at the first training step."""

@@ -36,11 +36,7 @@ def check_control_augmentation(share: float, scales, arrival: float = 0.0, limbs
                                source=None, teacher: str = "") -> None:
     """Refuse control-augmentation settings ``scale_factor_controls`` cannot use: ``share`` 0
     is off, and then the limbs, arrival and teacher settings, which only qualify the augmented
-    windows, have nothing to act on; a teacher gives every frame of those windows a target, so
-    an arrival weight has nothing left to keep. ``source`` (the config file) is named in the error."""
-    if teacher and arrival:
-        raise KeydanceError("train.vfac_aug_arrival keeps the last frame of windows that have no pose "
-                            "target; with train.vfac_teacher every frame has one, so set it to 0", source)
+    windows, have nothing to act on. ``source`` (the config file) is named in the error."""
     if share == 0:
         for name, on in (("vfac_aug_limbs", limbs_only), ("vfac_aug_arrival", arrival),
                          ("vfac_teacher", teacher)):

@@ -102,7 +102,8 @@ class TrainConfig:
     vfac_aug_arrival: float = 0.0
     # A checkpoint whose network, followed by the following step, gives the control-augmented
     # windows pose targets that meet their scaled request (keydance.distil), so they keep their
-    # whole L_rec; "" = none (the windows drop their pose terms).
+    # whole L_rec (vfac_aug_arrival then weighs their keyframe k2 as that many frames more);
+    # "" = none (the windows drop their pose terms).
     vfac_teacher: str = ""
     val_lengths: tuple[int, ...] = (10, 30, 50)
     val_stride: int = 25
