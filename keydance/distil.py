@@ -29,13 +29,13 @@ TARGETS = ("local", "facing", "contacts", "vel")
 class FollowTeacher:
     """A frozen network plus the following step, giving control-augmented windows their targets."""
 
-    def __init__(self, path: str, skeleton: Skeleton, device="cpu", source=None):
+    def __init__(self, path: str, skeleton: Skeleton, device="cpu"):
         ck = load_checkpoint(path)
         net, _, teacher_skeleton = build_model(ck)
         if teacher_skeleton.joints != skeleton.joints:
             raise KeydanceError(f"train.vfac_teacher is a {teacher_skeleton.name!r} model "
                                 f"({teacher_skeleton.num_joints} joints); the training data is "
-                                f"{skeleton.name!r} ({skeleton.num_joints} joints)", source or path)
+                                f"{skeleton.name!r} ({skeleton.num_joints} joints)", path)
         self.net = net.to(device).eval()
         for p in self.net.parameters():
             p.requires_grad_(False)
