@@ -27,8 +27,8 @@ from keydance.checkpoint import load_checkpoint, save_checkpoint
 from keydance.curriculum import Curriculum
 from keydance.data.cache import load_clips, prepare, read_index
 from keydance.data.augment import scale_factor_controls
-from keydance.distil import FollowTeacher
 from keydance.data.windows import WindowSampler, to_torch, window_stats
+from keydance.distil import FollowTeacher
 from keydance.errors import KeydanceError
 from keydance.features import FEATURE_VERSION
 from keydance.model.registry import ModelFamily, family_of
@@ -292,8 +292,7 @@ class TrainingLoop:
         self.t0 = self.t_rate = time.time()  # start of this process's training; of the current rate count
         self.frames_done = 0
         self.bar = None  # the progress bar (rank 0, when asked for)
-        teacher = getattr(tc, "vfac_teacher", "")
-        self.teacher = FollowTeacher(teacher, data.skeleton, dist.device) if teacher else None
+        self.teacher = FollowTeacher(tc.vfac_teacher, data.skeleton, dist.device) if tc.vfac_teacher else None
 
     def checkpoint(self) -> dict:
         """Everything a checkpoint holds: weights, optimiser, config, skeleton, progress,
