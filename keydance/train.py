@@ -192,6 +192,7 @@ def build_network(family: ModelFamily, cfg, data: TrainingData, ck: dict | None,
                              None if window is None else window // 2)
         net.set_stats(stats)
         net.to(dist.device)
+    freeze_except(net, cfg.train.trainable)  # before DDP, which then leaves the frozen weights out
     if cfg.train.compile:
         from keydance.model.compiled import compile_per_frame
 
@@ -201,6 +202,21 @@ def build_network(family: ModelFamily, cfg, data: TrainingData, ck: dict | None,
     from torch.nn.parallel import DistributedDataParallel
 
     return net, DistributedDataParallel(net, device_ids=[dist.device.index] if dist.device.type == "cuda" else None)
+
+
+def freeze_except(net: torch.nn.Module, trainable: tuple[str, ...]) -> None:
+    """Leave only the top-level modules named in ``trainable`` to train (all when it is empty).
+    A name that is not one of the network's modules with weights is refused, so that a typo
+    cannot freeze the whole network."""
+    if not trainable:
+        return
+    modules = {name for name, m in net.named_children() if any(True for _ in m.parameters())}
+    unknown = [name for name in trainable if name not in modules]
+    if unknown:
+        raise KeydanceError(f"train.trainable: {', '.join(map(repr, unknown))} is not a part of this network "
+                            f"with weights; choose from {', '.join(sorted(modules))}")
+    for name, p in net.named_parameters():
+        p.requires_grad_(name.split(".", 1)[0] in trainable)
 
 
 @dataclass
@@ -255,7 +271,7 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     if ck is None and getattr(cfg.train, "init_from", ""):
         init = initial_weights(cfg, td)
     net, model = build_network(family, cfg, td, ck or init, dist)
-    opt = family.optimizer(net.parameters(), cfg)
+    opt = family.optimizer([p for p in net.parameters() if p.requires_grad], cfg)
     loop = TrainingLoop(family, cfg, dist, run, td, net, model, opt, restore(ck, opt, run / "checkpoint-last.pt"),
                         [str(d) for d in data])
     if dist.main:

@@ -576,3 +576,34 @@ def test_control_augmented_training_runs_and_resumes_exactly(cache5, tmp_path, t
                    "--data", cache5, "--out", plain, "--max-steps", "4").returncode == 0
     c = load_checkpoint(plain / "checkpoint-last.pt")
     assert any(not torch.equal(a["model"][k], c["model"][k]) for k in a["model"])  # the augmentation did something
+
+
+@needs_data
+def test_a_fine_tune_of_one_part_moves_that_part_only_and_resumes_exactly(cache5, tmp_path, tiny_config_path):
+    """train.trainable: from --init-from weights, only the named modules' weights change (the
+    normalisation statistics and every other weight are the start's, bit for bit), and the run
+    resumes exactly."""
+    base = ("train", "--preset", "cpu", "--config", tiny_config_path, "--quiet", "--threads", "1", "--data", cache5)
+    assert run_cli(*base, "--out", tmp_path / "start", "--max-steps", "2").returncode == 0
+    start_path = tmp_path / "start" / "checkpoint-last.pt"
+    cfg = dict(TINY, train=dict(TINY["train"], trainable=["velocity_factor_controller"], init_from=str(start_path),
+                                lr=3e-3))
+    p = tmp_path / "part.json"
+    p.write_text(json.dumps(cfg))
+    a = trained_and_resumed_exactly(p, cache5, tmp_path)
+    start = load_checkpoint(start_path)
+    changed = {k for k in start["model"] if not torch.equal(start["model"][k], a["model"][k])}
+    assert changed and all(k.startswith("velocity_factor_controller.") for k in changed), sorted(changed)[:5]
+    # the optimiser holds the trainable weights only
+    n_trainable = sum(1 for k in start["model"] if k.startswith("velocity_factor_controller.")
+                      and start["model"][k].dtype.is_floating_point and not k.endswith(("_mean", "_std")))
+    assert len(a["optimizer"]["state"]) == n_trainable
+
+
+def test_a_trainable_name_that_is_no_part_of_the_network_is_refused(cache5, tmp_path):
+    p = tmp_path / "typo.json"
+    p.write_text(json.dumps(dict(TINY, train=dict(TINY["train"], trainable=["velocity_factor_controler"]))))
+    r = run_cli("train", "--preset", "cpu", "--config", p, "--quiet", "--threads", "1", "--data", cache5,
+                "--out", tmp_path / "run", "--max-steps", "1")
+    assert r.returncode == 2 and "velocity_factor_controler" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "velocity_factor_controller" in r.stderr

@@ -105,6 +105,10 @@ class TrainConfig:
     # whole L_rec (vfac_aug_arrival then weighs their keyframe k2 as that many frames more);
     # "" = none (the windows drop their pose terms).
     vfac_teacher: str = ""
+    # The network's parts that train (names of its top-level modules, e.g.
+    # "velocity_factor_controller"); every other weight stays as the run started (a fine-tune
+    # of one pathway; keydance.train.freeze_except). () = all of them (the paper's training).
+    trainable: tuple[str, ...] = ()
     val_lengths: tuple[int, ...] = (10, 30, 50)
     val_stride: int = 25
     val_max_windows: int = 256
