@@ -12,6 +12,9 @@ stays: the student learns to do by itself what the teacher needs the following s
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import numpy as np
 
 from keydance.checkpoint import build_model, load_checkpoint
@@ -40,6 +43,10 @@ class FollowTeacher:
         for p in self.net.parameters():
             p.requires_grad_(False)
         self.skeleton, self.device = skeleton, device
+        #: the file's SHA-256, kept in the run's checkpoints: a resume with another teacher
+        #: behind the same path would not be exact (``check_resumed_teacher``)
+        self.sha256 = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        self.path = path
 
     def motion(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
         """Canonical (B, N+1, ...) windows -> the teacher's global positions (B, N+1, J, 3) cm,
@@ -78,3 +85,13 @@ class FollowTeacher:
             out["contacts"][i, 1:] = f.contacts[1:]
             out["vel"][i, 1:] = f.velocities[1:]
         return out
+
+
+def check_resumed_teacher(ck: dict, teacher: FollowTeacher | None) -> None:
+    """Refuse to resume a run whose teacher file is not the one it was trained with (a run saved
+    before checkpoints kept the teacher's SHA-256 is not checked)."""
+    kept = ck.get("teacher_sha256")
+    if teacher is not None and kept and kept != teacher.sha256:
+        raise KeydanceError("--resume: train.vfac_teacher is not the file this run was trained with (its SHA-256 "
+                            f"differs: {teacher.sha256[:12]} against the run's {kept[:12]}), so the resume would "
+                            "not be exact; put the original back at this path to resume", teacher.path)

@@ -28,7 +28,7 @@ from keydance.curriculum import Curriculum
 from keydance.data.cache import load_clips, prepare, read_index
 from keydance.data.augment import scale_factor_controls
 from keydance.data.windows import WindowSampler, to_torch, window_stats
-from keydance.distil import FollowTeacher
+from keydance.distil import FollowTeacher, check_resumed_teacher
 from keydance.errors import KeydanceError
 from keydance.features import FEATURE_VERSION
 from keydance.model.registry import ModelFamily, family_of
@@ -274,6 +274,8 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     opt = family.optimizer([p for p in net.parameters() if p.requires_grad], cfg)
     loop = TrainingLoop(family, cfg, dist, run, td, net, model, opt, restore(ck, opt, run / "checkpoint-last.pt"),
                         [str(d) for d in data])
+    if ck is not None:
+        check_resumed_teacher(ck, loop.teacher)
     if dist.main:
         start_run_logs(run, cfg, None if ck is None else loop.progress.step)
     loop.run(max_steps, progress, max_minutes)
@@ -326,6 +328,7 @@ class TrainingLoop:
             "examples": _examples(self.data.train_clips, self.data.skeleton, index),
             "wall_time_s": self.wall_s(), "machine": machine(), "data": self.data_paths,
             "split": self.data.split,
+            **({} if self.teacher is None else {"teacher_sha256": self.teacher.sha256}),
         }
 
     def wall_s(self) -> float:

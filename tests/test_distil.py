@@ -12,7 +12,7 @@ from conftest import needs_data, run_cli
 from test_train import TINY
 from test_training_recipe import cache5, trained_and_resumed_exactly  # noqa: F401  (cache5: a module fixture)
 
-from keydance.checkpoint import load_checkpoint
+from keydance.checkpoint import load_checkpoint, save_checkpoint
 from keydance.data.augment import scale_factor_controls
 from keydance.data.cache import load_clips, read_index
 from keydance.data.windows import WindowSampler
@@ -120,3 +120,26 @@ def test_a_missing_teacher_is_a_one_line_error(cache5, tmp_path):  # noqa: F811
                 "--data", cache5, "--out", tmp_path / "run", "--max-steps", "1")
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and str(missing) in r.stderr, r.stderr
+
+
+@needs_data
+def test_a_resume_with_another_teacher_behind_the_path_is_refused(cache5, tmp_path):  # noqa: F811
+    """The run keeps its teacher's SHA-256: if the file at train.vfac_teacher changes between the
+    stop and the resume, the resume (which would not be exact) stops in one line naming it, and
+    goes on once the original is back."""
+    teacher = tmp_path / "teacher.pt"
+    teacher.write_bytes(SHIPPED.read_bytes())
+    base = ("train", "--preset", "cpu", "--config", _config(tmp_path, "t.json", str(teacher)), "--quiet",
+            "--threads", "1", "--data", cache5, "--out", tmp_path / "run")
+    assert run_cli(*base, "--max-steps", "1").returncode == 0
+    ck = load_checkpoint(teacher)
+    name = next(k for k, v in ck["model"].items() if v.dtype.is_floating_point)
+    ck["model"][name] = ck["model"][name] + 1e-3
+    save_checkpoint(ck, teacher)
+    r = run_cli(*base, "--max-steps", "2", "--resume")
+    assert r.returncode == 2 and str(teacher) in r.stderr and "SHA-256" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    teacher.write_bytes(SHIPPED.read_bytes())
+    r = run_cli(*base, "--max-steps", "2", "--resume")
+    assert r.returncode == 0, r.stderr
+    assert load_checkpoint(tmp_path / "run" / "checkpoint-last.pt")["step"] == 2
