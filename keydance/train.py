@@ -386,6 +386,10 @@ class TrainingLoop:
         length = int(rng.integers(min_len, max_len + 1))
         length = int(min(length, self.data.sampler.lengths.max() - 1))
         arrays = self.data.sampler.sample(rng, tc.batch_size, length)
+        n_fast = round(tc.fast_share * tc.batch_size)
+        if n_fast:
+            fast = self.data.sampler.sample_fast(rng, n_fast, length, tc.fast_top)
+            arrays = {k: np.concatenate([fast[k], v[n_fast:]]) for k, v in arrays.items()}
         if tc.vfac_aug:
             arrays = scale_factor_controls(arrays, rng, tc.vfac_aug, tuple(tc.vfac_aug_scale), tc.vfac_aug_limbs,
                                            tc.vfac_aug_arrival)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from conftest import MELODY, needs_data, run_cli
@@ -12,6 +13,7 @@ from test_train import TINY, _random_batch
 from keydance import train as train_mod
 from keydance.checkpoint import load_checkpoint
 from keydance.data.cache import read_index, split_clips
+from keydance.errors import KeydanceError
 from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, build_config, use_reference_step
 from keydance.model.config import ModelConfig, TrainConfig, apply_overrides
@@ -607,3 +609,47 @@ def test_a_trainable_name_that_is_no_part_of_the_network_is_refused(cache5, tmp_
                 "--out", tmp_path / "run", "--max-steps", "1")
     assert r.returncode == 2 and "velocity_factor_controler" in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "velocity_factor_controller" in r.stderr
+
+
+@needs_data
+def test_fast_limb_windows_are_the_recordings_whose_limbs_outrun_their_path(cache5):
+    """sample_fast draws real windows, all at or above the top share's cut of limb_ratios (read
+    again here from the windows themselves), well above what the uniform draw gives."""
+    from keydance.data.cache import load_clips
+    from keydance.data.windows import WindowSampler, limb_ratios
+
+    sampler = WindowSampler(load_clips(cache5, read_index(cache5), split="train"), get_skeleton("melody"),
+                            mirror=True)
+    rng = np.random.default_rng(0)
+
+    def ratio(w):  # the same reading, from canonical windows (the rotation keeps speeds)
+        limbs = w["vfac"][:, 1:, 1:].mean((1, 2))
+        root = np.linalg.norm(np.diff(w["root"], axis=1), axis=-1).mean(1)
+        return limbs / np.maximum(root, 0.3)
+
+    cut = np.quantile(np.concatenate([limb_ratios(f, 60) for f in sampler.features]), 0.75)
+    fast, uniform = sampler.sample_fast(rng, 64, 60, 0.25), sampler.sample(rng, 64, 60)
+    assert ratio(fast).min() >= cut * (1 - 1e-4)
+    assert np.median(ratio(fast)) > 1.2 * np.median(ratio(uniform))
+    assert fast["local"].shape == uniform["local"].shape and np.isfinite(fast["local"]).all()
+
+
+@needs_data
+def test_fast_limb_training_runs_resumes_exactly_and_differs(cache5, tmp_path, tiny_config_path):
+    p = tmp_path / "fast.json"
+    p.write_text(json.dumps(dict(TINY, train=dict(TINY["train"], fast_share=0.5, fast_top=0.25))))
+    a = trained_and_resumed_exactly(p, cache5, tmp_path)
+    plain = tmp_path / "plain"
+    assert run_cli("train", "--preset", "cpu", "--config", tiny_config_path, "--quiet", "--threads", "1",
+                   "--data", cache5, "--out", plain, "--max-steps", "4").returncode == 0
+    c = load_checkpoint(plain / "checkpoint-last.pt")
+    assert any(not torch.equal(a["model"][k], c["model"][k]) for k in a["model"])
+
+
+@pytest.mark.parametrize("train", [dict(fast_share=1.5), dict(fast_share=0.5, fast_top=0.0)])
+def test_bad_fast_limb_settings_are_refused_naming_the_file(tmp_path, train):
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps({"train": train}))
+    with pytest.raises(KeydanceError, match="fast_share") as err:
+        build_config("cpu", str(p))
+    assert str(p) in str(err.value)

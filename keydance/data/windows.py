@@ -58,6 +58,7 @@ class WindowSampler:
             perm = [lookup.get((int(mi[c]), int(mi[p])), k) for k, (c, p) in enumerate(b)]
             self.bones += [bl[perm] for bl in self.bones[: len(clips)]]
         self.lengths = np.array([f.num_frames for f in self.features])
+        self._fast: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
 
     def num_windows(self, length: int, stride: int = 1) -> int:
         return int(np.maximum((self.lengths - length - 1) // stride + 1, 0).sum())
@@ -70,10 +71,46 @@ class WindowSampler:
             raise KeydanceError(f"no training clip is longer than {length} frames")
         clip = rng.choice(len(self.features), size=batch, p=starts / starts.sum())
         k1 = (rng.random(batch) * starts[clip]).astype(int)
+        return self._windows(clip, k1, length)
+
+    def sample_fast(self, rng: np.random.Generator, batch: int, length: int, top: float) -> dict[str, np.ndarray]:
+        """Like ``sample``, but from the ``top`` share of the windows whose limbs move fastest
+        for their root's travel (``limb_ratios``): recorded motion with the kind of request a
+        scaled-up control makes, fast limbs on a path of the same speed."""
+        key = (length, top)
+        if key not in self._fast:
+            scores = [limb_ratios(f, length) for f in self.features]
+            cut = np.quantile(np.concatenate(scores), 1.0 - top)
+            clips = np.concatenate([np.full(int((r >= cut).sum()), c) for c, r in enumerate(scores)])
+            starts = np.concatenate([np.flatnonzero(r >= cut) for r in scores])
+            self._fast[key] = clips, starts
+        clips, starts = self._fast[key]
+        pick = rng.integers(len(starts), size=batch)
+        return self._windows(clips[pick], starts[pick], length)
+
+    def _windows(self, clip: np.ndarray, k1: np.ndarray, length: int) -> dict[str, np.ndarray]:
         picks = list(zip(clip.tolist(), k1.tolist()))
         out = canonical(gather(self.features, picks, length))
         out["bones"] = np.stack([self.bones[c] for c in clip])
         return out
+
+
+#: root travel (cm/frame) below which a window counts as standing: its limbs' ratio is taken
+#: against this speed, so dancing on the spot is not an unbounded ratio
+STANDING_SPEED = 0.3
+
+
+def limb_ratios(f: Features, length: int) -> np.ndarray:
+    """For every window start k (the same starts ``sample`` draws), the four limbs' mean velocity
+    factor over frames k+1..k+length divided by the root's mean speed over them (at least
+    STANDING_SPEED): how fast the limbs move for the path, the reading of
+    ``bench_factor_response.py --headroom``."""
+    limbs = np.concatenate([[0.0], np.cumsum(f.velocity_factors[1:, 1:].mean(-1))])
+    root = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(f.root_position, axis=0), axis=-1))])
+    n = max(f.num_frames - length, 0)
+    k = np.arange(n)
+    speed = np.maximum((root[k + length] - root[k]) / length, STANDING_SPEED)
+    return (limbs[k + length] - limbs[k]) / length / speed
 
 
 def window_stats(sampler: WindowSampler, rng: np.random.Generator, half_window: int | None,

@@ -105,6 +105,12 @@ class TrainConfig:
     # whole L_rec (vfac_aug_arrival then weighs their keyframe k2 as that many frames more);
     # "" = none (the windows drop their pose terms).
     vfac_teacher: str = ""
+    # Fast-limb windows: this share of every batch is drawn from the fast_top share of the
+    # training windows whose limbs move fastest for their root's travel
+    # (keydance.data.windows.limb_ratios): recorded motion, so nothing is dropped from the loss.
+    # 0 = off (the paper's uniform draw).
+    fast_share: float = 0.0
+    fast_top: float = 0.2
     # The network's parts that train (names of its top-level modules, e.g.
     # "velocity_factor_controller"); every other weight stays as the run started (a fine-tune
     # of one pathway; keydance.train.freeze_except). () = all of them (the paper's training).
@@ -259,4 +265,7 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
     tc = cfg.train
     check_control_augmentation(tc.vfac_aug, tc.vfac_aug_scale, tc.vfac_aug_arrival, tc.vfac_aug_limbs, config_file,
                                teacher=tc.vfac_teacher)
+    if not 0.0 <= tc.fast_share <= 1.0 or not 0.0 < tc.fast_top <= 1.0:
+        raise KeydanceError(f"train.fast_share must be in 0..1 and train.fast_top in (0, 1], not {tc.fast_share} "
+                            f"and {tc.fast_top}", config_file)
     return cfg
