@@ -616,7 +616,7 @@ def test_fast_limb_windows_are_the_recordings_whose_limbs_outrun_their_path(cach
     """sample_fast draws real windows, all at or above the top share's cut of limb_ratios (read
     again here from the windows themselves), well above what the uniform draw gives."""
     from keydance.data.cache import load_clips
-    from keydance.data.windows import WindowSampler, limb_ratios
+    from keydance.data.windows import STANDING_SPEED, WindowSampler, limb_ratios
 
     sampler = WindowSampler(load_clips(cache5, read_index(cache5), split="train"), get_skeleton("melody"),
                             mirror=True)
@@ -625,7 +625,7 @@ def test_fast_limb_windows_are_the_recordings_whose_limbs_outrun_their_path(cach
     def ratio(w):  # the same reading, from canonical windows (the rotation keeps speeds)
         limbs = w["vfac"][:, 1:, 1:].mean((1, 2))
         root = np.linalg.norm(np.diff(w["root"], axis=1), axis=-1).mean(1)
-        return limbs / np.maximum(root, 0.3)
+        return limbs / np.maximum(root, STANDING_SPEED)
 
     cut = np.quantile(np.concatenate([limb_ratios(f, 60) for f in sampler.features]), 0.75)
     fast, uniform = sampler.sample_fast(rng, 64, 60, 0.25), sampler.sample(rng, 64, 60)

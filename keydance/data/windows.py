@@ -81,9 +81,8 @@ class WindowSampler:
         if key not in self._fast:
             scores = [limb_ratios(f, length) for f in self.features]
             cut = np.quantile(np.concatenate(scores), 1.0 - top)
-            clips = np.concatenate([np.full(int((r >= cut).sum()), c) for c, r in enumerate(scores)])
-            starts = np.concatenate([np.flatnonzero(r >= cut) for r in scores])
-            self._fast[key] = clips, starts
+            hits = [np.flatnonzero(r >= cut) for r in scores]
+            self._fast[key] = np.concatenate([np.full(len(h), c) for c, h in enumerate(hits)]), np.concatenate(hits)
         clips, starts = self._fast[key]
         pick = rng.integers(len(starts), size=batch)
         return self._windows(clips[pick], starts[pick], length)
@@ -103,8 +102,9 @@ STANDING_SPEED = 0.3
 def limb_ratios(f: Features, length: int) -> np.ndarray:
     """For every window start k (the same starts ``sample`` draws), the four limbs' mean velocity
     factor over frames k+1..k+length divided by the root's mean speed over them (at least
-    STANDING_SPEED): how fast the limbs move for the path, the reading of
-    ``bench_factor_response.py --headroom``."""
+    STANDING_SPEED): how fast the limbs move for the path. It is the ratio
+    ``bench_factor_response.py --headroom`` reads, except that the benchmark leaves standing
+    windows out where this holds their speed at STANDING_SPEED."""
     limbs = np.concatenate([[0.0], np.cumsum(f.velocity_factors[1:, 1:].mean(-1))])
     root = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(f.root_position, axis=0), axis=-1))])
     n = max(f.num_frames - length, 0)
