@@ -27,25 +27,43 @@ def save_checkpoint(state: dict, path: str | os.PathLike) -> None:
 
 def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     """A checkpoint file's dict, read as weights and plain data only, its contents checked."""
-    path = Path(path)
-    if path.is_dir():
-        raise KeydanceError("is a folder, expected a checkpoint .pt file", path)
-    if not path.is_file():
-        raise KeydanceError("checkpoint not found", path)
+    path = _checkpoint_file(path)
     ck = _read_weights_only(path, map_location)
     _check_contents(ck, path)
     return ck
 
 
-def _read_weights_only(path: Path, map_location) -> object:
-    """``torch.load(weights_only=True)``, every failure told as one KeydanceError line."""
+def load_checkpoint_and_digest(path: str | os.PathLike, map_location="cpu") -> tuple[dict, str]:
+    """``load_checkpoint`` and the SHA-256 of the very bytes it loaded: one read, so the digest
+    cannot describe a file that changed between reading it and hashing it."""
+    import hashlib
+
+    path = _checkpoint_file(path)
+    raw = path.read_bytes()
+    ck = _read_weights_only(path, map_location, io.BytesIO(raw))
+    _check_contents(ck, path)
+    return ck, hashlib.sha256(raw).hexdigest()
+
+
+def _checkpoint_file(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        raise KeydanceError("is a folder, expected a checkpoint .pt file", path)
+    if not path.is_file():
+        raise KeydanceError("checkpoint not found", path)
+    return path
+
+
+def _read_weights_only(path: Path, map_location, source=None) -> object:
+    """``torch.load(weights_only=True)`` of ``source`` (default: the file at ``path``), every
+    failure told as one KeydanceError line naming ``path``."""
     import torch
 
     try:
         with warnings.catch_warnings():
             # e.g. "Detected pickle protocol 4": not the user's concern, and a second stderr line
             warnings.simplefilter("ignore", UserWarning)
-            return torch.load(path, map_location=map_location, weights_only=True)
+            return torch.load(path if source is None else source, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
         # torch's own text advises weights_only=False; say instead what was refused.
         found = re.search(r"GLOBAL\s+([\w.]+)", str(err))

@@ -12,12 +12,9 @@ stays: the student learns to do by itself what the teacher needs the following s
 
 from __future__ import annotations
 
-import hashlib
-from pathlib import Path
-
 import numpy as np
 
-from keydance.checkpoint import build_model, load_checkpoint
+from keydance.checkpoint import build_model, load_checkpoint_and_digest
 from keydance.errors import KeydanceError
 from keydance.features import compute_features, positions_from_features
 from keydance.skeleton import Skeleton
@@ -33,7 +30,9 @@ class FollowTeacher:
     """A frozen network plus the following step, giving control-augmented windows their targets."""
 
     def __init__(self, path: str, skeleton: Skeleton, device="cpu"):
-        ck = load_checkpoint(path)
+        #: the file's SHA-256, kept in the run's checkpoints: a resume with another teacher
+        #: behind the same path would not be exact (``check_resumed_teacher``)
+        ck, self.sha256 = load_checkpoint_and_digest(path)
         net, _, teacher_skeleton = build_model(ck)
         if teacher_skeleton.joints != skeleton.joints:
             raise KeydanceError(f"train.vfac_teacher is a {teacher_skeleton.name!r} model "
@@ -43,9 +42,6 @@ class FollowTeacher:
         for p in self.net.parameters():
             p.requires_grad_(False)
         self.skeleton, self.device = skeleton, device
-        #: the file's SHA-256, kept in the run's checkpoints: a resume with another teacher
-        #: behind the same path would not be exact (``check_resumed_teacher``)
-        self.sha256 = hashlib.sha256(Path(path).read_bytes()).hexdigest()
         self.path = path
 
     def motion(self, arrays: dict[str, np.ndarray]) -> np.ndarray:

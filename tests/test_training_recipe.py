@@ -479,6 +479,7 @@ def test_bad_control_augmentation_is_refused_at_start_up(tmp_path, train, match)
     ({"train": {"tempo": [1.25, "x"]}}, r"train.tempo\[1\] must be a number, not 'x'"),
     ({"model": {"enc_hidden": [256, 128.5]}}, r"model.enc_hidden\[1\] must be a whole number"),
     ({"train": {"nope": 1}}, r"unknown config key train.nope"),
+    ({"source": "other.json"}, r"unknown config key source"),  # where a config came from is not a setting
     ({"loss": 3}, r"config loss must be a table"),
 ])
 def test_config_values_of_the_wrong_type_are_refused_naming_the_file(tmp_path, overrides, match):
@@ -502,6 +503,7 @@ def test_config_values_are_taken_as_their_fields_types(tmp_path):
     assert cfg.train.vfac_aug_scale == (1.0, 2.0) and all(isinstance(x, float) for x in cfg.train.vfac_aug_scale)
     assert cfg.train.tempo == (1.25,) and cfg.model.enc_hidden == (64, 32)
     assert type(cfg).from_dict(cfg.to_dict()) == cfg
+    assert cfg.source == str(p) and "source" not in cfg.to_dict()  # kept for errors, not saved with the run
 
 
 @needs_data
@@ -609,6 +611,7 @@ def test_a_trainable_name_that_is_no_part_of_the_network_is_refused(cache5, tmp_
                 "--out", tmp_path / "run", "--max-steps", "1")
     assert r.returncode == 2 and "velocity_factor_controler" in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "velocity_factor_controller" in r.stderr
+    assert "typo.json" in r.stderr, r.stderr  # the file the name came from
 
 
 @needs_data

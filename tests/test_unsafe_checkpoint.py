@@ -19,7 +19,7 @@ from conftest import run_cli
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from keydance.checkpoint import load_checkpoint, save_checkpoint
+from keydance.checkpoint import load_checkpoint, load_checkpoint_and_digest, save_checkpoint
 from keydance.errors import KeydanceError
 from keydance.features import FEATURE_VERSION
 
@@ -164,6 +164,26 @@ def test_damaged_or_foreign_checkpoints_are_clear_errors(tmp_path):
     proc = run_cli("info", cases["truncated"][0])
     line = _one_line(proc.stderr)
     assert proc.returncode == 2 and "not a readable checkpoint" in line, line
+
+
+def test_the_digest_reader_refuses_what_load_checkpoint_refuses(tmp_path):
+    """``load_checkpoint_and_digest`` (the teacher's reader) loads from the bytes it hashes: the
+    same refusals, each naming the file, and on a good file the same contents and its SHA-256."""
+    import hashlib
+
+    marker = tmp_path / "code-ran"
+    evil = tmp_path / "evil.pt"
+    evil_checkpoint(evil, PAYLOADS["path_touch"](marker))
+    cases = {"evil": (evil, "refused"), **_damaged_files(tmp_path)}
+    for name, (path, words) in cases.items():
+        with pytest.raises(KeydanceError) as info:
+            load_checkpoint_and_digest(path)
+        assert words in str(info.value) and str(path) in str(info.value), (name, str(info.value))
+    assert not marker.exists()
+    good = tmp_path / "good.pt"
+    ck, digest = load_checkpoint_and_digest(good)
+    assert digest == hashlib.sha256(good.read_bytes()).hexdigest()
+    assert ck.keys() == load_checkpoint(good).keys()
 
 
 @pytest.fixture(scope="module")

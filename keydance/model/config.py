@@ -136,9 +136,14 @@ class RunConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     ablation: str | None = None
+    #: the config file the overrides came from, for errors that can only be found later (a
+    #: ``train.trainable`` name is checked once the network is built); not saved with the run
+    source: str | None = field(default=None, compare=False, repr=False)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        del d["source"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> RunConfig:
@@ -182,7 +187,7 @@ def apply_overrides(obj, updates: dict, path: str | os.PathLike | None = None) -
 
 def _apply(obj, updates: dict, where: str) -> None:
     hints = typing.get_type_hints(type(obj))
-    names = {f.name for f in dataclasses.fields(obj)}
+    names = {f.name for f in dataclasses.fields(obj)} - {"source"}  # RunConfig.source is not a setting
     for key, value in updates.items():
         name = f"{where}.{key}" if where else str(key)
         if key not in names:
@@ -252,6 +257,7 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
     cfg = preset(preset_name)
     if config_file:
         apply_overrides(cfg, read_overrides(config_file), config_file)
+        cfg.source = str(config_file)
     if ablation:
         if ablation not in ABLATIONS:
             raise KeydanceError(f"unknown ablation {ablation!r}; choose from {', '.join(ABLATIONS)}")
