@@ -192,7 +192,7 @@ def build_network(family: ModelFamily, cfg, data: TrainingData, ck: dict | None,
                              None if window is None else window // 2)
         net.set_stats(stats)
         net.to(dist.device)
-    freeze_except(net, cfg.train.trainable, getattr(cfg, "source", None))  # before DDP, which then leaves the frozen weights out
+    freeze_except(net, cfg.train.trainable, cfg.source)  # before DDP, which then leaves the frozen weights out
     if cfg.train.compile:
         from keydance.model.compiled import compile_per_frame
 

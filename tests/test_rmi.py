@@ -90,6 +90,18 @@ def test_config_rejects_unknown_keys(tmp_path):
     assert build_rmi_config("cpu").train.batch_size == 64  # the main cpu preset's, for matched budgets
 
 
+def test_where_a_config_came_from_is_kept_for_errors_not_saved(tmp_path):
+    """RMIConfig.source, like RunConfig's: set from the file, not a setting, not in to_dict."""
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"train": {"steps": 5}}))
+    cfg = build_rmi_config("cpu", str(p))
+    assert cfg.source == str(p) and "source" not in cfg.to_dict()
+    assert RMIConfig.from_dict(cfg.to_dict()) == cfg
+    p.write_text(json.dumps({"source": "other.json"}))
+    with pytest.raises(KeydanceError, match="unknown config key source"):
+        build_rmi_config("cpu", str(p))
+
+
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
     if not MELODY.is_dir():
@@ -116,6 +128,12 @@ def test_train_then_inbetween(cache, tmp_path):
     assert (run / "checkpoint-best.pt").is_file()
     again = subprocess.run(r.args, capture_output=True, text=True, env=env, timeout=120)
     assert again.returncode == 2 and "--resume" in again.stderr and "Traceback" not in again.stderr
+    typo = tmp_path / "typo.json"  # a train.trainable name that is no part of RMI's network
+    typo.write_text(json.dumps(dict(TINY, train=dict(TINY["train"], trainable=["lstmm"]))))
+    bad = subprocess.run([sys.executable, "-m", "keydance", "train", "--method", "rmi", "--data", str(cache),
+                          "--out", str(tmp_path / "typo-run"), "--max-steps", "1", "--config", str(typo),
+                          "--quiet", "--threads", "1"], capture_output=True, text=True, env=env, timeout=120)
+    assert bad.returncode == 2 and "lstmm" in bad.stderr and str(typo) in bad.stderr, bad.stderr[-2000:]
 
     clip, k1, N = MELODY / "DANCE_C_4", 30, 12
     req = tmp_path / "req.jsonl"

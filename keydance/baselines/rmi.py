@@ -17,7 +17,7 @@ trajectory control, PLU, AMSGrad, the shared curriculum): docs/rmi.md.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -25,7 +25,7 @@ from torch import nn
 
 from keydance.errors import KeydanceError
 from keydance.synthesis.inference import model_predict_fn
-from keydance.model.config import TrainConfig, apply_overrides, read_overrides
+from keydance.model.config import NOT_A_SETTING, TrainConfig, apply_overrides, read_overrides, settings_dict
 from keydance.model.config import preset as _main_preset
 from keydance.model.layers import POSE_STATS, CanonicalNet, mlp, scheduled_sampling
 from keydance.model.layout import rmi_out
@@ -74,9 +74,11 @@ class RMIConfig:
     loss: RMILossConfig = field(default_factory=RMILossConfig)
     optim: RMIOptimConfig = field(default_factory=RMIOptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    #: the config file the overrides came from (as ``RunConfig.source``)
+    source: str | None = field(default=None, compare=False, repr=False, metadata=NOT_A_SETTING)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return settings_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> RMIConfig:
@@ -113,6 +115,7 @@ def build_rmi_config(preset_name: str = "cpu", config_file: str | None = None,
         if data.get("kind", KIND) != KIND:
             raise KeydanceError("config kind must be 'rmi'", config_file)
         apply_overrides(cfg, data, config_file)
+        cfg.source = str(config_file)
     if seed is not None:
         cfg.train.seed = seed
     return cfg

@@ -129,6 +129,21 @@ class TrainConfig:
     init_from: str = ""
 
 
+#: the metadata of a config field that is no setting: a config file cannot set it
+#: (``apply_overrides``) and the run does not save it (``settings_dict``)
+NOT_A_SETTING = {"setting": False}
+
+
+def settings_dict(cfg) -> dict:
+    """A config dataclass as the plain dict a run saves: ``asdict`` without its top-level
+    fields that are no setting (``NOT_A_SETTING``)."""
+    d = asdict(cfg)
+    for f in dataclasses.fields(cfg):
+        if not f.metadata.get("setting", True):
+            del d[f.name]
+    return d
+
+
 @dataclass
 class RunConfig:
     preset: str = "paper"
@@ -137,13 +152,11 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     ablation: str | None = None
     #: the config file the overrides came from, for errors that can only be found later (a
-    #: ``train.trainable`` name is checked once the network is built); not saved with the run
-    source: str | None = field(default=None, compare=False, repr=False)
+    #: ``train.trainable`` name is checked once the network is built)
+    source: str | None = field(default=None, compare=False, repr=False, metadata=NOT_A_SETTING)
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        del d["source"]
-        return d
+        return settings_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> RunConfig:
@@ -187,7 +200,7 @@ def apply_overrides(obj, updates: dict, path: str | os.PathLike | None = None) -
 
 def _apply(obj, updates: dict, where: str) -> None:
     hints = typing.get_type_hints(type(obj))
-    names = {f.name for f in dataclasses.fields(obj)} - {"source"}  # RunConfig.source is not a setting
+    names = {f.name for f in dataclasses.fields(obj) if f.metadata.get("setting", True)}
     for key, value in updates.items():
         name = f"{where}.{key}" if where else str(key)
         if key not in names:
