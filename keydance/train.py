@@ -392,7 +392,7 @@ class TrainingLoop:
             arrays = {k: np.concatenate([fast[k], v[n_fast:]]) for k, v in arrays.items()}
         if tc.vfac_aug:
             arrays = scale_factor_controls(arrays, rng, tc.vfac_aug, tuple(tc.vfac_aug_scale), tc.vfac_aug_limbs,
-                                           tc.vfac_aug_arrival)
+                                           tc.vfac_aug_arrival, tc.vfac_aug_weight)
             if self.teacher is not None:
                 arrays = self.teacher(arrays, arrays["gt_weight"] == 0)
         batch = to_torch(arrays, dev)

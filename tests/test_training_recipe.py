@@ -435,6 +435,12 @@ def test_control_augmentation_scales_the_factors_of_the_chosen_windows():
     assert np.array_equal(arrive["arrival_weight"], np.where(chosen, 5.0, 0.0))
     with pytest.raises(KeydanceError, match="vfac_aug_arrival"):
         scale_factor_controls(batch, rng, 0.25, (1.2, 1.6), arrival=-1.0)
+    assert "vfac_weight" not in out  # weight 1: no key, the plain L_vfac
+    heavy = scale_factor_controls(batch, np.random.default_rng(1), 0.25, (1.2, 1.6), vfac_weight=4.0)
+    assert np.array_equal(heavy["vfac_weight"], np.where(chosen, 4.0, 1.0))
+    assert np.array_equal(heavy["vfac"], out["vfac"])  # the same windows and scales
+    with pytest.raises(KeydanceError, match="vfac_aug_weight must be above 0"):
+        scale_factor_controls(batch, rng, 0.25, (1.2, 1.6), vfac_weight=0.0)
 
 
 def test_arrival_weight_needs_control_augmentation(tmp_path):
@@ -455,6 +461,8 @@ def test_arrival_weight_needs_control_augmentation(tmp_path):
     ({"vfac_aug": 0.25, "vfac_aug_scale": [0.0, 1.2]}, "vfac_aug_scale a range"),
     ({"vfac_aug": 0.25, "vfac_aug_arrival": -1.0}, "vfac_aug_arrival must be at least 0"),
     ({"vfac_teacher": "t.pt"}, "vfac_teacher qualifies .*needs train.vfac_aug"),
+    ({"vfac_aug_weight": 4.0}, "vfac_aug_weight qualifies .*needs train.vfac_aug"),
+    ({"vfac_aug": 0.25, "vfac_aug_weight": -1.0}, "vfac_aug_weight must be above 0"),
 ])
 def test_bad_control_augmentation_is_refused_at_start_up(tmp_path, train, match):
     """Refused by build_config, naming the config file, not at the first training step."""
@@ -553,6 +561,30 @@ def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():
     f0 = compute_losses(pred, dict(far, gt_weight=w), net, cfg, batch["bones"])
     assert float(f["rec"]) > float(d["rec"]) * 1.05
     assert float(f0["rec"]) == pytest.approx(float(a["rec"]), rel=1e-6)
+
+
+def test_control_augmented_windows_l_vfac_can_weigh_more():
+    """vfac_weight scales each window's L_vfac: all 1 is the plain term; a window weighted k
+    adds k times its own error, and the other terms do not change."""
+    skel = get_skeleton("melody")
+    mc = ModelConfig(enc_hidden=(32, 16), dec_hidden=(32, 16), lstm_hidden=16, tf_heads=2, tf_head_dim=8, tf_ff=16,
+                     ctrl_out=16)
+    torch.manual_seed(0)
+    net = KeydanceNet(mc, skel)
+    batch = _random_batch(skel, 4, 9)
+    pred = net(batch)
+    cfg = build_config("cpu").loss
+    plain = compute_losses(pred, batch, net, cfg, batch["bones"])
+    ones = compute_losses(pred, dict(batch, vfac_weight=torch.ones(4)), net, cfg, batch["bones"])
+    assert float(ones["vfac"]) == pytest.approx(float(plain["vfac"]), rel=1e-6)
+    per_window = (((pred["vfac"] - batch["vfac"][:, 1:]) / (cfg.vfac_unit or cfg.length_unit_cm)) ** 2).sum(-1).mean(-1)
+    w = torch.tensor([1.0, 4.0, 1.0, 1.0])
+    heavy = compute_losses(pred, dict(batch, vfac_weight=w), net, cfg, batch["bones"])
+    assert float(heavy["vfac"]) == pytest.approx(float((per_window * w).mean()), rel=1e-5)
+    assert float(heavy["vfac"]) > float(plain["vfac"])
+    assert all(float(heavy[k]) == pytest.approx(float(plain[k]), rel=1e-6) for k in ("rec", "con", "root", "key"))
+    assert float(heavy["total"] - plain["total"]) == pytest.approx(
+        cfg.w_vfac * float(heavy["vfac"] - plain["vfac"]), rel=1e-3)
 
 
 def trained_and_resumed_exactly(config, data, tmp_path) -> dict:

@@ -33,13 +33,13 @@ def mirror_features(f: Features, skeleton: Skeleton) -> Features:
 
 
 def check_control_augmentation(share: float, scales, arrival: float = 0.0, limbs_only: bool = False,
-                               source=None, teacher: str = "") -> None:
+                               source=None, teacher: str = "", vfac_weight: float = 1.0) -> None:
     """Refuse control-augmentation settings ``scale_factor_controls`` cannot use: ``share`` 0
-    is off, and then the limbs, arrival and teacher settings, which only qualify the augmented
-    windows, have nothing to act on. ``source`` (the config file) is named in the error."""
+    is off, and then the limbs, arrival, teacher and L_vfac weight settings, which only qualify
+    the augmented windows, have nothing to act on. ``source`` (the config file) is named in the error."""
     if share == 0:
         for name, on in (("vfac_aug_limbs", limbs_only), ("vfac_aug_arrival", arrival),
-                         ("vfac_teacher", teacher)):
+                         ("vfac_teacher", teacher), ("vfac_aug_weight", vfac_weight != 1.0)):
             if on:
                 raise KeydanceError(f"train.{name} qualifies the control-augmented windows, "
                                     "so it needs train.vfac_aug above 0", source)
@@ -53,11 +53,13 @@ def check_control_augmentation(share: float, scales, arrival: float = 0.0, limbs
                             f"positive scales, got {share} and {scales}", source)
     if not arrival >= 0.0:
         raise KeydanceError(f"train.vfac_aug_arrival must be at least 0, got {arrival}", source)
+    if not vfac_weight > 0.0:
+        raise KeydanceError(f"train.vfac_aug_weight must be above 0, got {vfac_weight}", source)
 
 
 def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator, share: float,
                           scales: tuple[float, float], limbs_only: bool = False,
-                          arrival: float = 0.0) -> dict[str, np.ndarray]:
+                          arrival: float = 0.0, vfac_weight: float = 1.0) -> dict[str, np.ndarray]:
     """Control augmentation: about ``share`` of the windows of a batch get their velocity-factor
     control (frames 1..N; the keyframe's own factor at frame 0 stays) multiplied by a scale drawn
     uniformly from ``scales``; with ``limbs_only`` the four limbs' factors only, the trunk's
@@ -67,10 +69,12 @@ def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator
     consistency; L_vfac against the scaled control): ``gt_weight`` is 0 for them and 1 for the
     others, read by ``keydance.losses.compute_losses``. Their last frame is the keyframe k2, a given pose:
     ``arrival`` > 0 keeps its pose and contact reconstruction, weighted as that many recorded
-    frames (``arrival_weight``: ``arrival`` for the chosen windows, 0 for the others)."""
+    frames (``arrival_weight``: ``arrival`` for the chosen windows, 0 for the others).
+    ``vfac_weight`` != 1 weighs the chosen windows' L_vfac that many times a recorded window's
+    (``vfac_weight``: ``vfac_weight`` for the chosen windows, 1 for the others)."""
     if share == 0:
         raise KeydanceError("train.vfac_aug is 0: no window to augment")
-    check_control_augmentation(share, scales, arrival)
+    check_control_augmentation(share, scales, arrival, vfac_weight=vfac_weight)
     lo, hi = scales
     n = batch["vfac"].shape[0]
     chosen = rng.random(n) < share
@@ -82,4 +86,6 @@ def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator
     out["gt_weight"] = (~chosen).astype(np.float32)
     if arrival:
         out["arrival_weight"] = np.where(chosen, arrival, 0.0).astype(np.float32)
+    if vfac_weight != 1.0:
+        out["vfac_weight"] = np.where(chosen, vfac_weight, 1.0).astype(np.float32)
     return out

@@ -100,6 +100,10 @@ class TrainConfig:
     # contact reconstruction stays, weighted as this many recorded frames (0 = dropped with the
     # in-between frames). Under no_key_loss nothing else pulls those windows towards k2.
     vfac_aug_arrival: float = 0.0
+    # The control-augmented windows' L_vfac, the one term that asks them to meet the scaled
+    # request, weighted this many times a recorded window's (1 = the same weight). It gives the
+    # request more pull without dropping the pose terms of more windows, as a larger share would.
+    vfac_aug_weight: float = 1.0
     # A checkpoint whose network, followed by the following step, gives the control-augmented
     # windows pose targets that meet their scaled request (keydance.distil), so they keep their
     # whole L_rec (vfac_aug_arrival then weighs their keyframe k2 as that many frames more);
@@ -283,7 +287,7 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
         cfg.train.seed = seed
     tc = cfg.train
     check_control_augmentation(tc.vfac_aug, tc.vfac_aug_scale, tc.vfac_aug_arrival, tc.vfac_aug_limbs, config_file,
-                               teacher=tc.vfac_teacher)
+                               teacher=tc.vfac_teacher, vfac_weight=tc.vfac_aug_weight)
     if not 0.0 <= tc.fast_share <= 1.0 or not 0.0 < tc.fast_top <= 1.0:
         raise KeydanceError(f"train.fast_share must be in 0..1 and train.fast_top in (0, 1], not {tc.fast_share} "
                             f"and {tc.fast_top}", config_file)
