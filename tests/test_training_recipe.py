@@ -19,6 +19,16 @@ from keydance.model import KeydanceNet, build_config, use_reference_step
 from keydance.model.config import ModelConfig, TrainConfig, apply_overrides
 from keydance.skeleton import get_skeleton
 
+
+def _small_net():
+    """The melody skeleton and a small KeydanceNet, seeded: the loss tests' network."""
+    skel = get_skeleton("melody")
+    mc = ModelConfig(enc_hidden=(32, 16), dec_hidden=(32, 16), lstm_hidden=16, tf_heads=2, tf_head_dim=8, tf_ff=16,
+                     ctrl_out=16)
+    torch.manual_seed(0)
+    return skel, KeydanceNet(mc, skel)
+
+
 CLIPS = ("DANCE_C_4", "DANCE_W_1", "DANCE_R_2", "DANCE_W_2", "DANCE_W_3")
 
 
@@ -176,11 +186,7 @@ def test_cosine_can_start_late():
 
 
 def test_vfac_unit_weighs_the_factor_loss():
-    skel = get_skeleton("melody")
-    mc = ModelConfig(enc_hidden=(32, 16), dec_hidden=(32, 16), lstm_hidden=16, tf_heads=2, tf_head_dim=8, tf_ff=16,
-                     ctrl_out=16)
-    torch.manual_seed(0)
-    net = KeydanceNet(mc, skel)
+    skel, net = _small_net()
     batch = _random_batch(skel, 4, 9)
     pred = net(batch)
     cfg = build_config("cpu").loss
@@ -192,11 +198,7 @@ def test_vfac_unit_weighs_the_factor_loss():
 
 @pytest.mark.parametrize("N", [9, 14])  # both branches of L_key: N <= 2m and N > 2m
 def test_key_unit_weighs_the_keyframe_loss(N):
-    skel = get_skeleton("melody")
-    mc = ModelConfig(enc_hidden=(32, 16), dec_hidden=(32, 16), lstm_hidden=16, tf_heads=2, tf_head_dim=8, tf_ff=16,
-                     ctrl_out=16)
-    torch.manual_seed(0)
-    net = KeydanceNet(mc, skel)
+    skel, net = _small_net()
     batch = _random_batch(skel, 4, N)
     pred = net(batch)
     cfg = build_config("cpu").loss
@@ -527,11 +529,7 @@ def test_cli_refuses_a_config_value_of_the_wrong_type(tmp_path):
 def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():
     """A window with gt_weight 0 has no recorded in-between poses: changing them does not change
     any loss term; the same change in a weighted window does. Weights of all 1 give the plain loss."""
-    skel = get_skeleton("melody")
-    mc = ModelConfig(enc_hidden=(32, 16), dec_hidden=(32, 16), lstm_hidden=16, tf_heads=2, tf_head_dim=8, tf_ff=16,
-                     ctrl_out=16)
-    torch.manual_seed(0)
-    net = KeydanceNet(mc, skel)
+    skel, net = _small_net()
     N = 9
     batch = _random_batch(skel, 4, N)
     pred = net(batch)
@@ -566,11 +564,7 @@ def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():
 def test_control_augmented_windows_l_vfac_can_weigh_more():
     """vfac_weight scales each window's L_vfac: all 1 is the plain term; a window weighted k
     adds k times its own error, and the other terms do not change."""
-    skel = get_skeleton("melody")
-    mc = ModelConfig(enc_hidden=(32, 16), dec_hidden=(32, 16), lstm_hidden=16, tf_heads=2, tf_head_dim=8, tf_ff=16,
-                     ctrl_out=16)
-    torch.manual_seed(0)
-    net = KeydanceNet(mc, skel)
+    skel, net = _small_net()
     batch = _random_batch(skel, 4, 9)
     pred = net(batch)
     cfg = build_config("cpu").loss
