@@ -23,7 +23,7 @@ from keydance.skeleton import Skeleton
 
 #: Defaults, chosen by the measurements in docs/follow.md.
 ITERATIONS = 60
-SMOOTH = 0.25  # re-checked on validation for the nineteenth melody.pt (2026-12-20, session 24; docs/follow.md)
+SMOOTH = 0.25  # re-checked on validation for the twentieth melody.pt (2026-12-20, session 25; docs/follow.md)
 BONES = 1.0
 FEET = 4.0
 STAY = 0.01
