@@ -5,7 +5,7 @@ mean generated factor over the transition's frames is set against the mean reque
 
     .venv/bin/python benchmarks/bench_factor_response.py [--checkpoint checkpoints/melody.pt]
         [--data ../shared/data/melody] [--split val|test] [--length 50] [--follow]
-        [--bootstrap B] [--headroom]
+        [--bootstrap B] [--thirds] [--headroom]
 
 The network alone by default (``--follow`` adds the following step). ``--split`` picks the
 checkpoint's validation clips (for choosing) or its test clips (for reporting). Prints a table
@@ -48,6 +48,9 @@ def main() -> int:
     ap.add_argument("--headroom", action="store_true",
                     help="also read the checkpoint's training clips: how often a recorded part moves 1.5 times "
                          "as fast, for its root's speed, as the median window does")
+    ap.add_argument("--thirds", action="store_true",
+                    help="also split the transitions into thirds by their requested mean factor at scale 1 "
+                         "(calm, middle, lively) and print each third's slope and reference")
     ap.add_argument("--window", choices=("mixed", "requested"), default="mixed",
                     help="a diagnostic: 'requested' feeds the velocity-factor controller the requested factors "
                          "on past frames too, instead of the ones the network produced (the paper's mixture)")
@@ -74,7 +77,7 @@ def main() -> int:
     print(f"recorded motion on these transitions: acceleration {rec_acc:.3f} cm/frame^2")
     print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested | acceleration (cm/frame^2) |")
     print("| --- | --- | --- | --- | --- |")
-    rows, parts, floored, trunk_kept, per_job = {}, {}, {}, {}, {}
+    rows, parts, floored, trunk_kept, per_job, refs_per_job = {}, {}, {}, {}, {}, {}
     for s in SCALES:
         req, gen, acc, flo, pinned = [], [], [], [], []
         for p, k in jobs:
@@ -88,6 +91,7 @@ def main() -> int:
             pinned.append(np.concatenate([requested[:1] / s, flo[-1][1:]]))
         parts[s] = (np.mean(req, axis=0), np.mean(gen, axis=0))  # (5,) each: per part
         per_job[s] = (np.mean(req, axis=1), np.mean(gen, axis=1))  # (jobs,) each: over the parts
+        refs_per_job[s] = (np.mean(flo, axis=1), np.mean(pinned, axis=1))
         rows[s] = (float(parts[s][0].mean()), float(parts[s][1].mean()))
         floored[s] = float(np.mean(flo))
         trunk_kept[s] = float(np.mean(pinned))
@@ -116,6 +120,8 @@ def main() -> int:
     print(f"\nover the four limbs alone (the trunk's factor is mostly the given root path's travel): "
           f"slope {(gn[1] - gn[0]) / (rq[1] - rq[0]):.3f}, generated {gn[0]:.2f} / {gn[1]:.2f} cm/frame for "
           f"requested {rq[0]:.2f} / {rq[1]:.2f} at 0.5 / 1.5; a reading beside the Must's all-part slope above")
+    if args.thirds:
+        _by_thirds(per_job, refs_per_job)
     if args.headroom:
         _headroom(ck, args.data, N)
     return 0
@@ -168,6 +174,22 @@ def _clip_bootstrap(per_job: dict, clip_of_job: list, times: int) -> tuple[float
         (r0, g0), (r1, g1) = ((per_job[s][0][take].mean(), per_job[s][1][take].mean()) for s in (0.5, 1.5))
         slopes.append((g1 - g0) / (r1 - r0))
     return float(np.percentile(slopes, 2.5)), float(np.percentile(slopes, 97.5))
+
+
+def _by_thirds(per_job: dict, refs_per_job: dict) -> None:
+    """The slope and the two references over each third of the transitions, ranked by their
+    requested mean factor at scale 1 (the recorded motion's own pace): calm transitions have less
+    room between the root path's floor and the request, so the same network reads lower there."""
+    pace = per_job[1.0][0]
+    order = np.argsort(pace, kind="stable")
+    print("\n| third (by requested factor at 1.0) | transitions | requested at 1.0 (cm/frame) | slope "
+          "| reference | reference, trunk at its recorded speed |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name, take in zip(("calm", "middle", "lively"), np.array_split(order, 3)):
+        (r0, g0), (r1, g1) = ((per_job[s][0][take].mean(), per_job[s][1][take].mean()) for s in (0.5, 1.5))
+        (f0, k0), (f1, k1) = ((refs_per_job[s][0][take].mean(), refs_per_job[s][1][take].mean()) for s in (0.5, 1.5))
+        print(f"| {name} | {len(take)} | {pace[take].min():.2f} to {pace[take].max():.2f} (mean {pace[take].mean():.2f}) "
+              f"| {(g1 - g0) / (r1 - r0):.3f} | {(f1 - f0) / (r1 - r0):.2f} | {(k1 - k0) / (r1 - r0):.2f} |")
 
 
 def _headroom(ck: dict, data: str, N: int) -> None:

@@ -388,7 +388,7 @@ class TrainingLoop:
         arrays = self.data.sampler.sample(rng, tc.batch_size, length)
         n_fast = round(tc.fast_share * tc.batch_size)
         if n_fast:
-            fast = self.data.sampler.sample_fast(rng, n_fast, length, tc.fast_top)
+            fast = self.data.sampler.sample_fast(rng, n_fast, length, tc.fast_top, tc.fast_parts)
             arrays = {k: np.concatenate([fast[k], v[n_fast:]]) for k, v in arrays.items()}
         if tc.vfac_aug:
             arrays = scale_factor_controls(arrays, rng, tc.vfac_aug, tuple(tc.vfac_aug_scale), tc.vfac_aug_limbs,

@@ -641,26 +641,31 @@ def test_a_trainable_name_that_is_no_part_of_the_network_is_refused(cache5, tmp_
 
 
 @needs_data
-def test_fast_limb_windows_are_the_recordings_whose_limbs_outrun_their_path(cache5):
-    """sample_fast draws real windows, all at or above the top share's cut of limb_ratios (read
+@pytest.mark.parametrize("parts", ["limbs", "trunk"])
+def test_fast_windows_are_the_recordings_whose_parts_outrun_their_path(cache5, parts):
+    """sample_fast draws real windows, all at or above the top share's cut of part_ratios (read
     again here from the windows themselves), well above what the uniform draw gives."""
     from keydance.data.cache import load_clips
-    from keydance.data.windows import STANDING_SPEED, WindowSampler, limb_ratios
+    from keydance.data.windows import FAST_PARTS, STANDING_SPEED, WindowSampler, part_ratios
 
     sampler = WindowSampler(load_clips(cache5, read_index(cache5), split="train"), get_skeleton("melody"),
                             mirror=True)
     rng = np.random.default_rng(0)
+    cols = {"limbs": slice(1, 5), "trunk": slice(0, 1)}[parts]  # skeleton.PART_NAMES order, written out
+    assert FAST_PARTS[parts] in (slice(1, None), cols)
 
     def ratio(w):  # the same reading, from canonical windows (the rotation keeps speeds)
-        limbs = w["vfac"][:, 1:, 1:].mean((1, 2))
+        part = w["vfac"][:, 1:, cols].mean((1, 2))
         root = np.linalg.norm(np.diff(w["root"], axis=1), axis=-1).mean(1)
-        return limbs / np.maximum(root, STANDING_SPEED)
+        return part / np.maximum(root, STANDING_SPEED)
 
-    cut = np.quantile(np.concatenate([limb_ratios(f, 60) for f in sampler.features]), 0.75)
-    fast, uniform = sampler.sample_fast(rng, 64, 60, 0.25), sampler.sample(rng, 64, 60)
+    cut = np.quantile(np.concatenate([part_ratios(f, 60, parts) for f in sampler.features]), 0.75)
+    fast, uniform = sampler.sample_fast(rng, 64, 60, 0.25, parts), sampler.sample(rng, 64, 60)
     assert ratio(fast).min() >= cut * (1 - 1e-4)
-    assert np.median(ratio(fast)) > 1.2 * np.median(ratio(uniform))
+    assert np.median(ratio(fast)) > (1.2 if parts == "limbs" else 1.05) * np.median(ratio(uniform))
     assert fast["local"].shape == uniform["local"].shape and np.isfinite(fast["local"]).all()
+    other = sampler.sample_fast(np.random.default_rng(0), 64, 60, 0.25, "trunk" if parts == "limbs" else "limbs")
+    assert not np.array_equal(other["local"], fast["local"])  # the two pools are told apart
 
 
 @needs_data
@@ -675,10 +680,11 @@ def test_fast_limb_training_runs_resumes_exactly_and_differs(cache5, tmp_path, t
     assert any(not torch.equal(a["model"][k], c["model"][k]) for k in a["model"])
 
 
-@pytest.mark.parametrize("train", [dict(fast_share=1.5), dict(fast_share=0.5, fast_top=0.0)])
+@pytest.mark.parametrize("train", [dict(fast_share=1.5), dict(fast_share=0.5, fast_top=0.0),
+                                   dict(fast_share=0.5, fast_parts="arms")])
 def test_bad_fast_limb_settings_are_refused_naming_the_file(tmp_path, train):
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"train": train}))
-    with pytest.raises(KeydanceError, match="fast_share") as err:
+    with pytest.raises(KeydanceError, match="fast_share|fast_parts") as err:
         build_config("cpu", str(p))
     assert str(p) in str(err.value)

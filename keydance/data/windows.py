@@ -58,7 +58,7 @@ class WindowSampler:
             perm = [lookup.get((int(mi[c]), int(mi[p])), k) for k, (c, p) in enumerate(b)]
             self.bones += [bl[perm] for bl in self.bones[: len(clips)]]
         self.lengths = np.array([f.num_frames for f in self.features])
-        self._fast: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
+        self._fast: dict[tuple[int, float, str], tuple[np.ndarray, np.ndarray]] = {}
 
     def num_windows(self, length: int, stride: int = 1) -> int:
         return int(np.maximum((self.lengths - length - 1) // stride + 1, 0).sum())
@@ -73,13 +73,15 @@ class WindowSampler:
         k1 = (rng.random(batch) * starts[clip]).astype(int)
         return self._windows(clip, k1, length)
 
-    def sample_fast(self, rng: np.random.Generator, batch: int, length: int, top: float) -> dict[str, np.ndarray]:
-        """Like ``sample``, but from the ``top`` share of the windows whose limbs move fastest
-        for their root's travel (``limb_ratios``): recorded motion with the kind of request a
-        scaled-up control makes, fast limbs on a path of the same speed."""
-        key = (length, top)
+    def sample_fast(self, rng: np.random.Generator, batch: int, length: int, top: float,
+                    parts: str = "limbs") -> dict[str, np.ndarray]:
+        """Like ``sample``, but from the ``top`` share of the windows whose ``parts`` (the four
+        limbs, or the trunk) move fastest for their root's travel (``part_ratios``): recorded
+        motion with the kind of request a scaled-up control makes, fast parts on a path of the
+        same speed."""
+        key = (length, top, parts)
         if key not in self._fast:
-            scores = [limb_ratios(f, length) for f in self.features]
+            scores = [part_ratios(f, length, parts) for f in self.features]
             cut = np.quantile(np.concatenate(scores), 1.0 - top)
             hits = [np.flatnonzero(r >= cut) for r in scores]
             self._fast[key] = np.concatenate([np.full(len(h), c) for c, h in enumerate(hits)]), np.concatenate(hits)
@@ -99,13 +101,22 @@ class WindowSampler:
 STANDING_SPEED = 0.3
 
 
+#: the velocity-factor columns ``part_ratios`` reads (skeleton.PART_NAMES: the trunk is column 0)
+FAST_PARTS = {"limbs": slice(1, None), "trunk": slice(0, 1)}
+
+
 def limb_ratios(f: Features, length: int) -> np.ndarray:
-    """For every window start k (the same starts ``sample`` draws), the four limbs' mean velocity
-    factor over frames k+1..k+length divided by the root's mean speed over them (at least
-    STANDING_SPEED): how fast the limbs move for the path. It is the ratio
-    ``bench_factor_response.py --headroom`` reads, except that the benchmark leaves standing
-    windows out where this holds their speed at STANDING_SPEED."""
-    limbs = np.concatenate([[0.0], np.cumsum(f.velocity_factors[1:, 1:].mean(-1))])
+    """``part_ratios`` of the four limbs."""
+    return part_ratios(f, length, "limbs")
+
+
+def part_ratios(f: Features, length: int, parts: str = "limbs") -> np.ndarray:
+    """For every window start k (the same starts ``sample`` draws), the mean velocity factor of
+    ``parts`` (``FAST_PARTS``: the four limbs together, or the trunk) over frames k+1..k+length
+    divided by the root's mean speed over them (at least STANDING_SPEED): how fast those parts
+    move for the path. It is the ratio ``bench_factor_response.py --headroom`` reads, except
+    that the benchmark leaves standing windows out where this holds their speed at STANDING_SPEED."""
+    limbs = np.concatenate([[0.0], np.cumsum(f.velocity_factors[1:, FAST_PARTS[parts]].mean(-1))])
     root = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(f.root_position, axis=0), axis=-1))])
     n = max(f.num_frames - length, 0)
     k = np.arange(n)

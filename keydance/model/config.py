@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from keydance.data.augment import check_control_augmentation
+from keydance.data.windows import FAST_PARTS
 from keydance.errors import KeydanceError
 
 ABLATIONS = ("one_lstm", "condition_fc", "one_decoder", "no_vfac", "no_key_loss")
@@ -110,11 +111,12 @@ class TrainConfig:
     # "" = none (the windows drop their pose terms).
     vfac_teacher: str = ""
     # Fast-limb windows: this share of every batch is drawn from the fast_top share of the
-    # training windows whose limbs move fastest for their root's travel
-    # (keydance.data.windows.limb_ratios): recorded motion, so nothing is dropped from the loss.
-    # 0 = off (the paper's uniform draw).
+    # training windows whose fast_parts ("limbs": the four together; "trunk") move fastest for
+    # their root's travel (keydance.data.windows.part_ratios): recorded motion, so nothing is
+    # dropped from the loss. 0 = off (the paper's uniform draw).
     fast_share: float = 0.0
     fast_top: float = 0.2
+    fast_parts: str = "limbs"
     # The network's parts that train (names of its top-level modules, e.g.
     # "velocity_factor_controller"); every other weight stays as the run started (a fine-tune
     # of one pathway; keydance.train.freeze_except). () = all of them (the paper's training).
@@ -291,4 +293,7 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
     if not 0.0 <= tc.fast_share <= 1.0 or not 0.0 < tc.fast_top <= 1.0:
         raise KeydanceError(f"train.fast_share must be in 0..1 and train.fast_top in (0, 1], not {tc.fast_share} "
                             f"and {tc.fast_top}", config_file)
+    if tc.fast_parts not in FAST_PARTS:
+        raise KeydanceError(f"train.fast_parts must be one of {', '.join(FAST_PARTS)}, not {tc.fast_parts!r}",
+                            config_file)
     return cfg
