@@ -27,6 +27,8 @@ else:  # pragma: no cover
 
 PART_NAMES = ("trunk", "left_arm", "right_arm", "left_leg", "right_leg")
 NUM_PARTS = len(PART_NAMES)
+#: groups of the velocity-factor columns, by name (PART_NAMES order: the trunk is column 0)
+PART_GROUPS = {"limbs": slice(1, None), "trunk": slice(0, 1)}
 FACING_KEYS = ("left_hip", "right_hip", "left_shoulder", "right_shoulder")
 
 

@@ -13,7 +13,7 @@ from keydance.data.augment import mirror_features
 from keydance.data.cache import Clip
 from keydance.features import Features
 from keydance.rotations import rotate_y
-from keydance.skeleton import Skeleton
+from keydance.skeleton import PART_GROUPS, Skeleton
 
 
 def canonical(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -101,10 +101,6 @@ class WindowSampler:
 STANDING_SPEED = 0.3
 
 
-#: the velocity-factor columns ``part_ratios`` reads (skeleton.PART_NAMES: the trunk is column 0)
-FAST_PARTS = {"limbs": slice(1, None), "trunk": slice(0, 1)}
-
-
 def limb_ratios(f: Features, length: int) -> np.ndarray:
     """``part_ratios`` of the four limbs."""
     return part_ratios(f, length, "limbs")
@@ -112,11 +108,11 @@ def limb_ratios(f: Features, length: int) -> np.ndarray:
 
 def part_ratios(f: Features, length: int, parts: str = "limbs") -> np.ndarray:
     """For every window start k (the same starts ``sample`` draws), the mean velocity factor of
-    ``parts`` (``FAST_PARTS``: the four limbs together, or the trunk) over frames k+1..k+length
+    ``parts`` (``skeleton.PART_GROUPS``: the four limbs together, or the trunk) over frames k+1..k+length
     divided by the root's mean speed over them (at least STANDING_SPEED): how fast those parts
     move for the path. It is the ratio ``bench_factor_response.py --headroom`` reads, except
     that the benchmark leaves standing windows out where this holds their speed at STANDING_SPEED."""
-    limbs = np.concatenate([[0.0], np.cumsum(f.velocity_factors[1:, FAST_PARTS[parts]].mean(-1))])
+    limbs = np.concatenate([[0.0], np.cumsum(f.velocity_factors[1:, PART_GROUPS[parts]].mean(-1))])
     root = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(f.root_position, axis=0), axis=-1))])
     n = max(f.num_frames - length, 0)
     k = np.arange(n)

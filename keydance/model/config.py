@@ -16,8 +16,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from keydance.data.augment import check_control_augmentation
-from keydance.data.windows import FAST_PARTS
 from keydance.errors import KeydanceError
+from keydance.skeleton import PART_GROUPS
 
 ABLATIONS = ("one_lstm", "condition_fc", "one_decoder", "no_vfac", "no_key_loss")
 
@@ -293,7 +293,7 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
     if not 0.0 <= tc.fast_share <= 1.0 or not 0.0 < tc.fast_top <= 1.0:
         raise KeydanceError(f"train.fast_share must be in 0..1 and train.fast_top in (0, 1], not {tc.fast_share} "
                             f"and {tc.fast_top}", config_file)
-    if tc.fast_parts not in FAST_PARTS:
-        raise KeydanceError(f"train.fast_parts must be one of {', '.join(FAST_PARTS)}, not {tc.fast_parts!r}",
+    if tc.fast_parts not in PART_GROUPS:
+        raise KeydanceError(f"train.fast_parts must be one of {', '.join(PART_GROUPS)}, not {tc.fast_parts!r}",
                             config_file)
     return cfg
