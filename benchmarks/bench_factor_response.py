@@ -176,20 +176,29 @@ def _clip_bootstrap(per_job: dict, clip_of_job: list, times: int) -> tuple[float
     return float(np.percentile(slopes, 2.5)), float(np.percentile(slopes, 97.5))
 
 
-def _by_thirds(per_job: dict, refs_per_job: dict) -> None:
+def thirds(per_job: dict, refs_per_job: dict) -> list[tuple]:
     """The slope and the two references over each third of the transitions, ranked by their
-    requested mean factor at scale 1 (the recorded motion's own pace): calm transitions have less
-    room between the root path's floor and the request, so the same network reads lower there."""
+    requested mean factor at scale 1 (the recorded motion's own pace). The references say how much
+    room the root path's floor leaves each third, so a low slope can be told from a low ceiling.
+    ``per_job[s]`` and ``refs_per_job[s]`` are pairs of (jobs,) arrays at scale s: (requested,
+    generated) and (reference follower, the same with the trunk kept). Returns, calm first,
+    (name, transitions, pace min, pace max, pace mean, slope, reference, reference with the trunk kept)."""
     pace = per_job[1.0][0]
-    order = np.argsort(pace, kind="stable")
+    rows = []
+    for name, take in zip(("calm", "middle", "lively"), np.array_split(np.argsort(pace, kind="stable"), 3)):
+        (r0, g0), (r1, g1) = ((per_job[s][0][take].mean(), per_job[s][1][take].mean()) for s in (0.5, 1.5))
+        (f0, k0), (f1, k1) = ((refs_per_job[s][0][take].mean(), refs_per_job[s][1][take].mean()) for s in (0.5, 1.5))
+        rows.append((name, len(take), float(pace[take].min()), float(pace[take].max()), float(pace[take].mean()),
+                     float((g1 - g0) / (r1 - r0)), float((f1 - f0) / (r1 - r0)), float((k1 - k0) / (r1 - r0))))
+    return rows
+
+
+def _by_thirds(per_job: dict, refs_per_job: dict) -> None:
     print("\n| third (by requested factor at 1.0) | transitions | requested at 1.0 (cm/frame) | slope "
           "| reference | reference, trunk at its recorded speed |")
     print("| --- | --- | --- | --- | --- | --- |")
-    for name, take in zip(("calm", "middle", "lively"), np.array_split(order, 3)):
-        (r0, g0), (r1, g1) = ((per_job[s][0][take].mean(), per_job[s][1][take].mean()) for s in (0.5, 1.5))
-        (f0, k0), (f1, k1) = ((refs_per_job[s][0][take].mean(), refs_per_job[s][1][take].mean()) for s in (0.5, 1.5))
-        print(f"| {name} | {len(take)} | {pace[take].min():.2f} to {pace[take].max():.2f} (mean {pace[take].mean():.2f}) "
-              f"| {(g1 - g0) / (r1 - r0):.3f} | {(f1 - f0) / (r1 - r0):.2f} | {(k1 - k0) / (r1 - r0):.2f} |")
+    for name, n, lo, hi, mean, slope, ref, kept in thirds(per_job, refs_per_job):
+        print(f"| {name} | {n} | {lo:.2f} to {hi:.2f} (mean {mean:.2f}) | {slope:.3f} | {ref:.2f} | {kept:.2f} |")
 
 
 def _headroom(ck: dict, data: str, N: int) -> None:

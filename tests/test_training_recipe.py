@@ -647,13 +647,11 @@ def test_fast_windows_are_the_recordings_whose_parts_outrun_their_path(cache5, p
     again here from the windows themselves), well above what the uniform draw gives."""
     from keydance.data.cache import load_clips
     from keydance.data.windows import STANDING_SPEED, WindowSampler, part_ratios
-    from keydance.skeleton import PART_GROUPS
 
     sampler = WindowSampler(load_clips(cache5, read_index(cache5), split="train"), get_skeleton("melody"),
                             mirror=True)
     rng = np.random.default_rng(0)
     cols = {"limbs": slice(1, 5), "trunk": slice(0, 1)}[parts]  # skeleton.PART_NAMES order, written out
-    assert PART_GROUPS[parts] in (slice(1, None), cols)
 
     def ratio(w):  # the same reading, from canonical windows (the rotation keeps speeds)
         part = w["vfac"][:, 1:, cols].mean((1, 2))

@@ -112,12 +112,12 @@ def part_ratios(f: Features, length: int, parts: str = "limbs") -> np.ndarray:
     divided by the root's mean speed over them (at least STANDING_SPEED): how fast those parts
     move for the path. It is the ratio ``bench_factor_response.py --headroom`` reads, except
     that the benchmark leaves standing windows out where this holds their speed at STANDING_SPEED."""
-    limbs = np.concatenate([[0.0], np.cumsum(f.velocity_factors[1:, PART_GROUPS[parts]].mean(-1))])
+    part = np.concatenate([[0.0], np.cumsum(f.velocity_factors[1:, PART_GROUPS[parts]].mean(-1))])
     root = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(f.root_position, axis=0), axis=-1))])
     n = max(f.num_frames - length, 0)
     k = np.arange(n)
     speed = np.maximum((root[k + length] - root[k]) / length, STANDING_SPEED)
-    return (limbs[k + length] - limbs[k]) / length / speed
+    return (part[k + length] - part[k]) / length / speed
 
 
 def window_stats(sampler: WindowSampler, rng: np.random.Generator, half_window: int | None,
