@@ -77,7 +77,7 @@ def main() -> int:
     print(f"recorded motion on these transitions: acceleration {rec_acc:.3f} cm/frame^2")
     print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested | acceleration (cm/frame^2) |")
     print("| --- | --- | --- | --- | --- |")
-    rows, parts, floored, trunk_kept, per_job, refs_per_job = {}, {}, {}, {}, {}, {}
+    rows, parts, per_job, refs_per_job = {}, {}, {}, {}
     for s in SCALES:
         req, gen, acc, flo, pinned = [], [], [], [], []
         for p, k in jobs:
@@ -91,22 +91,21 @@ def main() -> int:
             pinned.append(np.concatenate([requested[:1] / s, flo[-1][1:]]))
         parts[s] = (np.mean(req, axis=0), np.mean(gen, axis=0))  # (5,) each: per part
         per_job[s] = (np.mean(req, axis=1), np.mean(gen, axis=1))  # (jobs,) each: over the parts
-        refs_per_job[s] = (np.mean(flo, axis=1), np.mean(pinned, axis=1))
+        refs_per_job[s] = (np.mean(flo, axis=1), np.mean(pinned, axis=1))  # the two references, likewise
         rows[s] = (float(parts[s][0].mean()), float(parts[s][1].mean()))
-        floored[s] = float(np.mean(flo))
-        trunk_kept[s] = float(np.mean(pinned))
         print(f"| {s:g} | {rows[s][0]:.2f} | {rows[s][1]:.2f} | {rows[s][1] / rows[s][0]:.2f} "
               f"| {np.mean(acc):.3f} |", flush=True)
-    slope = (rows[1.5][1] - rows[0.5][1]) / (rows[1.5][0] - rows[0.5][0])
+    asked = _rise(per_job, 0)
+    slope = _rise(per_job, 1) / asked
     print(f"response slope between scales 0.5 and 1.5: {slope:.3f} (1 = follows exactly, 0 = ignores the control)")
     if args.bootstrap:
         lo, hi = _clip_bootstrap(per_job, [p for p, _ in jobs], args.bootstrap)
         print(f"  95% interval, the clips resampled {args.bootstrap} times: {lo:.3f} to {hi:.3f}")
-    ref = (floored[1.5] - floored[0.5]) / (rows[1.5][0] - rows[0.5][0])
     print(f"reference: a follower that meets every request but never moves a part slower on average than the "
-          f"given root path travels (over each transition) scores {ref:.2f} "
-          f"({floored[0.5]:.2f} / {floored[1.5]:.2f} cm/frame at 0.5 / 1.5); a reading, not a bound")
-    kept = (trunk_kept[1.5] - trunk_kept[0.5]) / (rows[1.5][0] - rows[0.5][0])
+          f"given root path travels (over each transition) scores {_rise(refs_per_job, 0) / asked:.2f} "
+          f"({refs_per_job[0.5][0].mean():.2f} / {refs_per_job[1.5][0].mean():.2f} cm/frame at 0.5 / 1.5); "
+          "a reading, not a bound")
+    kept = _rise(refs_per_job, 1) / asked
     print(f"  the same follower with the trunk at its recorded speed (its factor is mostly the root path's travel, "
           f"which the scale leaves as it is) scores {kept:.2f}")
     print("\n| part | requested at 0.5 / 1.0 / 1.5 | generated at 0.5 / 1.0 / 1.5 | slope |")
@@ -162,6 +161,13 @@ def _split_clips(ck: dict, data: str, split: str) -> list:
     return [p for p in find_clips([data]) if (p.name if p.is_dir() else p.stem) in names]
 
 
+def _rise(per_scale: dict, i: int, take=slice(None)) -> float:
+    """How much the mean of column ``i`` of ``per_scale[s]`` (pairs of (jobs,) arrays: requested and
+    generated, or the two references) over the jobs ``take`` grows from scale 0.5 to 1.5: a slope's
+    numerator, or with the requests its denominator."""
+    return float(per_scale[1.5][i][take].mean() - per_scale[0.5][i][take].mean())
+
+
 def _clip_bootstrap(per_job: dict, clip_of_job: list, times: int) -> tuple[float, float]:
     """2.5th and 97.5th percentiles of the response slope over ``times`` resamplings of the clips
     with replacement (a clip's transitions go together: they share a dancer and a dance)."""
@@ -171,8 +177,7 @@ def _clip_bootstrap(per_job: dict, clip_of_job: list, times: int) -> tuple[float
     slopes = []
     for _ in range(times):
         take = np.concatenate([members[i] for i in rng.integers(len(clips), size=len(clips))])
-        (r0, g0), (r1, g1) = ((per_job[s][0][take].mean(), per_job[s][1][take].mean()) for s in (0.5, 1.5))
-        slopes.append((g1 - g0) / (r1 - r0))
+        slopes.append(_rise(per_job, 1, take) / _rise(per_job, 0, take))
     return float(np.percentile(slopes, 2.5)), float(np.percentile(slopes, 97.5))
 
 
@@ -186,10 +191,9 @@ def thirds(per_job: dict, refs_per_job: dict) -> list[tuple]:
     pace = per_job[1.0][0]
     rows = []
     for name, take in zip(("calm", "middle", "lively"), np.array_split(np.argsort(pace, kind="stable"), 3)):
-        (r0, g0), (r1, g1) = ((per_job[s][0][take].mean(), per_job[s][1][take].mean()) for s in (0.5, 1.5))
-        (f0, k0), (f1, k1) = ((refs_per_job[s][0][take].mean(), refs_per_job[s][1][take].mean()) for s in (0.5, 1.5))
+        asked = _rise(per_job, 0, take)
         rows.append((name, len(take), float(pace[take].min()), float(pace[take].max()), float(pace[take].mean()),
-                     float((g1 - g0) / (r1 - r0)), float((f1 - f0) / (r1 - r0)), float((k1 - k0) / (r1 - r0))))
+                     *(float(_rise(d, i, take) / asked) for d, i in ((per_job, 1), (refs_per_job, 0), (refs_per_job, 1)))))
     return rows
 
 
