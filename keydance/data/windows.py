@@ -101,11 +101,6 @@ class WindowSampler:
 STANDING_SPEED = 0.3
 
 
-def limb_ratios(f: Features, length: int) -> np.ndarray:
-    """``part_ratios`` of the four limbs."""
-    return part_ratios(f, length, "limbs")
-
-
 def part_ratios(f: Features, length: int, parts: str = "limbs") -> np.ndarray:
     """For every window start k (the same starts ``sample`` draws), the mean velocity factor of
     ``parts`` (``skeleton.PART_GROUPS``: the four limbs together, or the trunk) over frames k+1..k+length
