@@ -171,7 +171,7 @@ def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:
     first = cks[0]
     kept = [k for k, v in first["model"].items() if k.endswith(_MEASURED) or not v.is_floating_point()]
     for ck, src in zip(cks[1:], srcs[1:]):
-        for key in ("skeleton", "split", "feature_version"):
+        for key in ("skeleton", "split", "excluded", "feature_version"):
             if ck.get(key) != first.get(key):
                 raise KeydanceError(f"cannot average: its {key} is not {srcs[0].name}'s", src)
         if any(ck["config"].get(k) != first["config"].get(k) for k in ("kind", "model", "ablation")):

@@ -126,6 +126,12 @@ class TrainingData:
         """{clip: 'train' | 'val' | 'test'}, as every checkpoint stores it."""
         return {c["name"]: c["split"] for c in self.index["clips"]}
 
+    @property
+    def excluded(self) -> dict[str, list[list[int]]]:
+        """{training clip: [[first, last + 1], ...]}: the frames training leaves out (shared with
+        a validation or test clip, or repeating another training clip), as every checkpoint stores it."""
+        return {c["name"]: c["excluded"] for c in self.index["clips"] if c.get("excluded")}
+
 
 def load_training_data(tc, data: list[str], run: Path, skeleton: str | None, dist: Distributed) -> TrainingData:
     """The prepared cache (rank 0 prepares it; the others are told where), split into training
@@ -174,9 +180,9 @@ def initial_weights(cfg, data: TrainingData) -> dict:
     if ck["skeleton"].get("name") != data.skeleton.name:
         raise KeydanceError(f"train.init_from: the checkpoint is on skeleton {ck['skeleton'].get('name')!r}, "
                             f"the data on {data.skeleton.name!r}", path)
-    if ck.get("split") != data.split:
-        raise KeydanceError("train.init_from: the checkpoint's train/validation/test split is not the data's "
-                            "(a test clip could slip into training)", path)
+    if ck.get("split") != data.split or ck.get("excluded", {}) != data.excluded:
+        raise KeydanceError("train.init_from: the checkpoint's train/validation/test split (or the stretches "
+                            "it left out of training) is not the data's (test motion could slip into training)", path)
     return ck
 
 
@@ -264,7 +270,7 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
         cfg.train.compile = False
     set_seed(cfg.train.seed)
     td = load_training_data(cfg.train, data, run, skeleton, dist)
-    if ck is not None and ck.get("split") and ck["split"] != td.split:
+    if ck is not None and ck.get("split") and (ck["split"] != td.split or ck.get("excluded", {}) != td.excluded):
         raise KeydanceError("--resume: the data's train/validation/test split is not the run's (prepare it "
                             "with the run's --test-fraction, --val-fraction and --seed)", run)
     init = None
@@ -327,7 +333,7 @@ class TrainingLoop:
             "data_stats": _control_stats(index),
             "examples": _examples(self.data.train_clips, self.data.skeleton, index),
             "wall_time_s": self.wall_s(), "machine": machine(), "data": self.data_paths,
-            "split": self.data.split,
+            "split": self.data.split, "excluded": self.data.excluded,
             **({} if self.teacher is None else {"teacher_sha256": self.teacher.sha256}),
         }
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from keydance.data import overlap
 from keydance.errors import KeydanceError
 
 
@@ -74,13 +75,20 @@ def _info(args) -> None:
 
 
 def _prepare(args) -> None:
-    from keydance.data.cache import prepare
+    from keydance.data.cache import SplitSettings, prepare
 
-    index = prepare(args.data, args.output, skeleton=args.skeleton, test_fraction=args.test_fraction,
-                    val_fraction=args.val_fraction, seed=args.seed, progress=not args.quiet)
+    settings = SplitSettings(args.test_fraction, args.val_fraction, args.seed, args.overlap_threshold, args.min_run,
+                             args.margin, args.min_piece, args.style_pattern or None, args.split_candidates)
+    index = prepare(args.data, args.output, skeleton=args.skeleton, progress=not args.quiet, settings=settings)
     n = {s: sum(c["split"] == s for c in index["clips"]) for s in ("train", "val", "test")}
+    frames = {s: sum(c["frames"] for c in index["clips"] if c["split"] == s) for s in ("train", "val", "test")}
+    sm = index["split_summary"]
     print(f"{len(index['clips'])} clips ({n['train']} train, {n['val']} validation, {n['test']} test, "
           f"{index['_reused']} reused) -> {args.output}")
+    print(f"frames: {frames['val']} validation, {frames['test']} test; training uses {sm['train_frames']} of its "
+          f"{frames['train']}: {sm['cost']} left out as shared with validation or test clips (within "
+          f"{settings.threshold:g} cm for {settings.min_run}+ frames, a {settings.margin}-frame margin, pieces under "
+          f"{settings.min_piece} frames), {sm['repeated']} as repeats of other training frames")
 
 
 def register(sub) -> None:
@@ -114,5 +122,21 @@ def register(sub) -> None:
     pr.add_argument("--val-fraction", type=float, default=0.1,
                     help="share of clips for validation (checkpoint choice, early stopping, tuning)")
     pr.add_argument("--seed", type=int, default=0)
+    _overlap_args(pr)
+    pr.add_argument("--margin", type=int, default=overlap.MARGIN,
+                    help="frames left out of training each side of a stretch shared with a held-out clip")
+    pr.add_argument("--min-piece", type=int, default=overlap.MIN_PIECE,
+                    help="training pieces shorter than this (frames) are dropped: the longest training window")
+    pr.add_argument("--style-pattern", default=overlap.STYLE_PATTERN, metavar="REGEX",
+                    help="the style in a clip name (its first group); shares are kept per style; '' for none")
+    pr.add_argument("--split-candidates", type=int, default=overlap.CANDIDATES,
+                    help="seeded candidate splits; the one whose cuts cost the fewest training frames is kept")
     pr.add_argument("--quiet", action="store_true")
     pr.set_defaults(func=_prepare)
+
+
+def _overlap_args(p) -> None:
+    p.add_argument("--overlap-threshold", type=float, default=overlap.THRESHOLD_CM, metavar="CM",
+                   help="two poses match within this RMS distance over the joints (root-relative, facing frame)")
+    p.add_argument("--min-run", type=int, default=overlap.MIN_RUN, metavar="FRAMES",
+                   help="a shared stretch is at least this many consecutive matching frames")

@@ -1,5 +1,5 @@
 """Prepared feature caches and their clip splits, transition windows, augmentation."""
 
-from keydance.data.cache import Clip, find_clips, load_clips, prepare, read_index, split_clips
+from keydance.data.cache import Clip, find_clips, load_clips, prepare, read_index
 
-__all__ = ["Clip", "find_clips", "load_clips", "prepare", "read_index", "split_clips"]
+__all__ = ["Clip", "find_clips", "load_clips", "prepare", "read_index"]

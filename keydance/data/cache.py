@@ -11,12 +11,12 @@ import hashlib
 import json
 import logging
 import os
-import random
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from keydance.data import overlap
 from keydance.errors import KeydanceError, atomic_write
 from keydance.features import FEATURE_VERSION, Features, motion_features
 from keydance.kinematics import median_bone_lengths
@@ -64,27 +64,6 @@ def _clip_name(path: Path, taken: set[str]) -> str:
     return f"{stem}-{hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:6]}"
 
 
-def split_clips(names: list[str], test_fraction: float, seed: int, val_fraction: float = 0.0) -> dict[str, str]:
-    """Seeded split by clip: name -> 'train' | 'val' | 'test'.
-
-    The test clips are the first of one seeded shuffle and the validation clips the next, so
-    adding a validation share leaves the test clips as they were. At least one clip stays in
-    training, and a non-zero share gets at least one clip where there are enough.
-    """
-    order = sorted(names)
-    random.Random(seed).shuffle(order)
-
-    def share(fraction: float, available: int) -> int:
-        n = int(round(len(order) * fraction))
-        if fraction > 0 and available >= 2:
-            n = max(n, 1)
-        return min(n, max(available - 1, 0))
-
-    n_test = share(test_fraction, len(order))
-    n_val = share(val_fraction, len(order) - n_test)
-    return {n: ("test" if i < n_test else "val" if i < n_test + n_val else "train") for i, n in enumerate(order)}
-
-
 @dataclass
 class Clip:
     name: str
@@ -92,6 +71,7 @@ class Clip:
     split: str
     features: Features
     bone_lengths: np.ndarray  # (B,) median per bone over the clip, cm
+    piece: tuple[int, int] | None = None  # (first, last + 1) frames of the clip, for a training piece
 
 
 FEATURE_KEYS = ("root_position", "facing_angle", "local_positions", "velocities", "contacts", "velocity_factors")
@@ -114,16 +94,61 @@ def _stats(clips: list[Clip]) -> dict[str, list]:
     return out
 
 
-def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: str | None = None,
-            test_fraction: float = 0.2, seed: int = 0, progress: bool = True, val_fraction: float = 0.1) -> dict:
-    """Features for every clip under ``paths`` into ``cache``; returns the index."""
-    from keydance.io import load_motion, require_skeleton
-    from keydance.skeleton import get_skeleton
+@dataclass
+class SplitSettings:
+    """How ``prepare`` splits the clips (``keydance.data.overlap``; docs/data.md)."""
 
+    test_fraction: float = 0.2
+    val_fraction: float = 0.1
+    seed: int = 0
+    threshold: float = overlap.THRESHOLD_CM
+    min_run: int = overlap.MIN_RUN
+    margin: int = overlap.MARGIN
+    min_piece: int = overlap.MIN_PIECE
+    style_pattern: str | None = overlap.STYLE_PATTERN
+    candidates: int = overlap.CANDIDATES
+
+
+def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: str | None = None,
+            test_fraction: float = 0.2, seed: int = 0, progress: bool = True, val_fraction: float = 0.1,
+            settings: SplitSettings | None = None) -> dict:
+    """Features for every clip under ``paths`` into ``cache``, the motion the clips share, and a
+    split without leaks; returns the index. ``settings`` overrides the split's fractions and seed."""
+    settings = settings or SplitSettings(test_fraction, val_fraction, seed)
     cache = Path(cache)
     if cache.exists() and not cache.is_dir():
         raise KeydanceError("cache path exists and is not a folder", cache)
     (cache / "clips").mkdir(parents=True, exist_ok=True)
+    entries, reused, skel = _clip_entries(paths, cache, skeleton, progress)
+    clips = load_clips(cache, dict(clips=entries))
+    poses = [overlap.pose_vectors(c.features.local_positions) for c in clips]
+    ov = _cached_overlap(cache, entries, poses, settings)
+    sp = overlap.leak_free_split(ov, poses, settings.test_fraction, settings.val_fraction, settings.seed,
+                                 settings.style_pattern, settings.margin, settings.min_piece, settings.candidates)
+    for e in entries:
+        e["split"] = sp.split[e["name"]]
+        if e["name"] in sp.excluded:
+            e["excluded"] = sp.excluded[e["name"]]
+        else:
+            e.pop("excluded", None)
+    index = dict(feature_version=FEATURE_VERSION, skeleton=skel.to_dict(), seed=settings.seed,
+                 test_fraction=settings.test_fraction, val_fraction=settings.val_fraction,
+                 split_settings=asdict(settings), split_summary=sp.summary(), clips=entries)
+    train = load_clips(cache, index, split="train")
+    index["stats"] = _stats(train or load_clips(cache, index))
+    with atomic_write(cache / INDEX, "w") as fh:
+        json.dump(index, fh, indent=1)
+    log.info("prepared %d clips (%d reused) in %s", len(entries), reused, cache)
+    index["_reused"] = reused
+    return index
+
+
+def _clip_entries(paths, cache: Path, skeleton: str | None, progress: bool):
+    """(index entries, how many were reused, the skeleton): one features file per clip, reusing
+    those whose source is unchanged."""
+    from keydance.io import load_motion, require_skeleton
+    from keydance.skeleton import get_skeleton
+
     old = {}
     if (cache / INDEX).is_file():
         try:
@@ -132,23 +157,17 @@ def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: 
             old = {}
     files = find_clips(paths)
     skel_obj = get_skeleton(skeleton) if skeleton else None
-    entries, clips = [], []
-    reused = 0
-    try:
-        from tqdm import tqdm
+    entries, reused, taken = [], 0, set()
+    from tqdm import tqdm
 
-        it = tqdm(files, desc="prepare", unit="clip", disable=not progress)
-    except ImportError:  # pragma: no cover
-        it = files
-    taken: set[str] = set()
-    for f in it:
+    for f in tqdm(files, desc="prepare", unit="clip", disable=not progress):
         fp = _fingerprint(f)
         name = _clip_name(f, taken)
         taken.add(name)
         target = cache / "clips" / f"{name}.npz"
         if (fp in old and old[fp]["name"] == name and target.is_file()
                 and (skel_obj is None or old[fp]["skeleton"] == skel_obj.name)):
-            entry = old[fp]
+            entry = {k: v for k, v in old[fp].items() if k not in ("split", "excluded")}
             reused += 1
         else:
             motion = load_motion(f, skeleton=skel_obj)
@@ -164,21 +183,39 @@ def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: 
     if len(skel_names) > 1:
         raise KeydanceError(f"clips of several skeletons ({', '.join(skel_names)}); prepare one at a time "
                             "or pass --skeleton", cache)
-    from keydance.skeleton import get_skeleton as _get
+    return entries, reused, skel_obj or get_skeleton(skel_names[0])
 
-    skel = skel_obj or _get(skel_names[0])
-    split = split_clips([e["name"] for e in entries], test_fraction, seed, val_fraction)
-    for e in entries:
-        e["split"] = split[e["name"]]
-    index = dict(feature_version=FEATURE_VERSION, skeleton=skel.to_dict(), seed=seed,
-                 test_fraction=test_fraction, val_fraction=val_fraction, clips=entries)
-    clips = load_clips(cache, index, split="train") or load_clips(cache, index)
-    index["stats"] = _stats(clips)
-    with atomic_write(cache / INDEX, "w") as fh:
-        json.dump(index, fh, indent=1)
-    log.info("prepared %d clips (%d reused) in %s", len(entries), reused, cache)
-    index["_reused"] = reused
-    return index
+
+OVERLAP = "overlap.npz"
+
+
+def _cached_overlap(cache: Path, entries: list[dict], poses: list[np.ndarray],
+                    settings: SplitSettings) -> overlap.Overlap:
+    """The clips' shared motion (``overlap.find_overlap``), reused from ``overlap.npz`` while the
+    clips, threshold and minimum run are unchanged."""
+    key = hashlib.sha1(json.dumps([[e["name"], e["fingerprint"]] for e in entries]
+                                  + [settings.threshold, settings.min_run]).encode()).hexdigest()
+    path = cache / OVERLAP
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                if str(z["key"]) == key:
+                    return overlap.Overlap.from_arrays(z)
+        except (OSError, ValueError, KeyError):
+            pass
+    ov = overlap.find_overlap([e["name"] for e in entries], poses, settings.threshold, settings.min_run)
+    with atomic_write(path) as fh:
+        np.savez(fh, key=np.array(key), **ov.to_arrays())
+    return ov
+
+
+def read_overlap(cache: str | os.PathLike) -> overlap.Overlap:
+    """The shared motion ``prepare`` measured for a cache."""
+    path = Path(cache) / OVERLAP
+    if not path.is_file():
+        raise KeydanceError("no overlap.npz in the cache; run `keydance prepare` again", cache)
+    with np.load(path) as z:
+        return overlap.Overlap.from_arrays(z)
 
 
 def read_index(cache: str | os.PathLike) -> dict:
@@ -196,6 +233,8 @@ def read_index(cache: str | os.PathLike) -> dict:
 
 
 def load_clips(cache: str | os.PathLike, index: dict | None = None, split: str | None = None) -> list[Clip]:
+    """The clips of a cache (of one split). A training clip with ``excluded`` ranges comes as its
+    pieces: the stretches training uses, each a Clip with its ``piece``."""
     cache = Path(cache)
     index = index or read_index(cache)
     out = []
@@ -204,5 +243,12 @@ def load_clips(cache: str | os.PathLike, index: dict | None = None, split: str |
             continue
         with np.load(cache / e["file"]) as z:
             feats = Features(**{k: np.asarray(z[k], np.float32) for k in FEATURE_KEYS})
-            out.append(Clip(e["name"], e["source"], e.get("split", "train"), feats, np.asarray(z["bone_lengths"])))
+            bones = np.asarray(z["bone_lengths"])
+        clip = Clip(e["name"], e["source"], e.get("split", "train"), feats, bones)
+        if split == "train" and e.get("excluded"):
+            for i, j in overlap.pieces(feats.num_frames, e["excluded"]):
+                sub = Features(**{k: getattr(feats, k)[i:j] for k in FEATURE_KEYS})
+                out.append(Clip(e["name"], e["source"], "train", sub, bones, (i, j)))
+        else:
+            out.append(clip)
     return out
