@@ -1,5 +1,5 @@
-"""`keydance prepare`: per-clip feature files, a seeded 80/20 split by clip, statistics from the
-training clips, and a rerun that reuses the cache."""
+"""`keydance prepare`: per-clip feature files, a seeded split without leaks (tests/test_split.py
+tests the split itself), statistics from the frames training uses, and a rerun that reuses the cache."""
 
 from __future__ import annotations
 
@@ -9,16 +9,16 @@ import numpy as np
 import pytest
 from conftest import MELODY, needs_data, run_cli
 
-from keydance.data.cache import load_clips, read_index, split_clips
+from keydance.data.cache import load_clips, read_index
 
-# the five smallest melody sequences, read in place (never copied)
-DANCES = ["DANCE_W_24", "DANCE_W_22", "DANCE_W_23", "DANCE_W_18", "DANCE_W_10"]
+# five melody sequences of two styles, read in place (never copied)
+DANCES = ["DANCE_C_4", "DANCE_C_6", "DANCE_C_8", "DANCE_R_2", "DANCE_R_5"]
 
 
 def _prepare(cache, *extra):
     proc = run_cli("prepare", *[MELODY / d for d in DANCES], "-o", cache, "--quiet", *extra)
     assert proc.returncode == 0, proc.stderr
-    return proc.stdout.strip().splitlines()[-1]
+    return proc.stdout.strip().splitlines()[0]
 
 
 def _mtimes(cache):
@@ -36,16 +36,18 @@ def test_prepare_split_stats_and_reuse(tmp_path):
     clips = index["clips"]
     assert sorted(c["source"].split("/")[-1] for c in clips) == sorted(DANCES)
     assert len({c["name"] for c in clips}) == 5
-    # the split is by clip, seeded, and the documented function reproduces it
+    # the split is by clip, per style: the three cha-cha clips give one each to test and validation
     split = {c["name"]: c["split"] for c in clips}
     assert sorted(split.values()) == ["test", "train", "train", "train", "val"]
-    assert split == split_clips(list(split), 0.2, 0, 0.1)
+    assert split["DANCE_R_2"] == split["DANCE_R_5"] == "train"
     for c in clips:
         assert (cache / c["file"]).is_file()
         assert c["fps"] == 25.0
-    # statistics come from the training clips only
+    # statistics come from the frames training uses only
     train = load_clips(cache, split="train")
-    assert len(train) == 3 and len(load_clips(cache, split="test")) == len(load_clips(cache, split="val")) == 1
+    assert len({c.name for c in train}) == 3
+    assert len(load_clips(cache, split="test")) == len(load_clips(cache, split="val")) == 1
+    assert sum(c.features.num_frames for c in train) == index["split_summary"]["train_frames"]
     stats = index["stats"]
     for key in ("velocity_factors", "root_position", "local_positions"):
         cat = np.concatenate([getattr(c.features, key) for c in train]).astype(np.float64)
@@ -60,17 +62,6 @@ def test_prepare_split_stats_and_reuse(tmp_path):
     assert "5 reused" in line, line
     assert _mtimes(cache) == before
     assert {c["name"]: c["split"] for c in read_index(cache)["clips"]} == split
-
-
-def test_split_is_seeded_and_by_clip():
-    names = [f"clip{i:02d}" for i in range(50)]
-    a = split_clips(names, 0.2, seed=7)
-    assert a == split_clips(list(reversed(names)), 0.2, seed=7)  # input order does not matter
-    assert sum(v == "test" for v in a.values()) == 10
-    others = [split_clips(names, 0.2, seed=s) for s in range(8, 12)]
-    assert any(o != a for o in others)
-    assert split_clips(["only"], 0.2, seed=0) == {"only": "train"}
-    assert sorted(split_clips(["a", "b"], 0.2, seed=0).values()) == ["test", "train"]
 
 
 def test_prepare_errors_are_one_line(tmp_path):

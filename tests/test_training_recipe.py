@@ -12,7 +12,7 @@ from test_train import TINY, _random_batch
 
 from keydance import train as train_mod
 from keydance.checkpoint import load_checkpoint
-from keydance.data.cache import read_index, split_clips
+from keydance.data.cache import read_index
 from keydance.errors import KeydanceError
 from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, build_config, use_reference_step
@@ -41,17 +41,6 @@ def cache5(tmp_path_factory):
                 "--val-fraction", "0.2")
     assert r.returncode == 0, r.stderr
     return out
-
-
-def test_split_keeps_the_test_clips_when_validation_is_added():
-    names = [f"clip{i:02d}" for i in range(42)]
-    old = split_clips(names, 0.2, seed=0)
-    new = split_clips(names, 0.2, seed=0, val_fraction=0.1)
-    assert {n for n, s in old.items() if s == "test"} == {n for n, s in new.items() if s == "test"}
-    counts = {s: sum(v == s for v in new.values()) for s in ("train", "val", "test")}
-    assert counts == {"train": 30, "val": 4, "test": 8}
-    assert split_clips(["a", "b", "c"], 0.34, 0, 0.1).values().__len__() == 3
-    assert sorted(split_clips(["a", "b", "c"], 0.34, 0, 0.1).values()) == ["test", "train", "val"]
 
 
 @needs_data

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from keydance.data import overlap
 from keydance.errors import KeydanceError
 
@@ -77,6 +79,7 @@ def _info(args) -> None:
 def _prepare(args) -> None:
     from keydance.data.cache import SplitSettings, prepare
 
+    _check_prepare_args(args)
     settings = SplitSettings(args.test_fraction, args.val_fraction, args.seed, args.overlap_threshold, args.min_run,
                              args.margin, args.min_piece, args.style_pattern or None, args.split_candidates)
     index = prepare(args.data, args.output, skeleton=args.skeleton, progress=not args.quiet, settings=settings)
@@ -85,10 +88,79 @@ def _prepare(args) -> None:
     sm = index["split_summary"]
     print(f"{len(index['clips'])} clips ({n['train']} train, {n['val']} validation, {n['test']} test, "
           f"{index['_reused']} reused) -> {args.output}")
+    print(f"shared motion: {sm['pairs']} pairs of clips share a stretch; the largest group of linked clips has "
+          f"{sm['largest_group']} clips")
     print(f"frames: {frames['val']} validation, {frames['test']} test; training uses {sm['train_frames']} of its "
           f"{frames['train']}: {sm['cost']} left out as shared with validation or test clips (within "
           f"{settings.threshold:g} cm for {settings.min_run}+ frames, a {settings.margin}-frame margin, pieces under "
           f"{settings.min_piece} frames), {sm['repeated']} as repeats of other training frames")
+
+
+def _overlap(args) -> None:
+    from keydance.data.cache import find_clips
+    from keydance.features import motion_features
+    from keydance.io import load_motion, require_skeleton
+
+    _check_overlap_args(args)
+    names, poses = [], []
+    for f in find_clips(args.data):
+        motion = load_motion(f, skeleton=args.skeleton)
+        feats = motion_features(motion, require_skeleton(motion))
+        names.append(f.name if f.is_dir() else f.stem)
+        poses.append(overlap.pose_vectors(feats.local_positions))
+    ov = overlap.find_overlap(names, poses, args.overlap_threshold, args.min_run)
+    pairs = [p for p in overlap.shared_pairs(ov) if p.a < p.b]
+    if args.json:
+        from keydance.errors import atomic_write, check_output_path
+
+        out = check_output_path(args.json, args.data)
+        rows = [dict(a=p.a, b=p.b, shared=p.shared, longest=p.longest,
+                     stretches=[dict(first=i, last=j - 1, offset=o) for i, j, o in p.stretches]) for p in pairs]
+        with atomic_write(out, "w") as fh:
+            json.dump(dict(threshold_cm=args.overlap_threshold, min_run=args.min_run, pairs=rows), fh, indent=1)
+    print(f"{len(names)} clips, {sum(ov.frames)} frames; {len(pairs)} pairs share a stretch of {args.min_run}+ frames "
+          f"within {args.overlap_threshold:g} cm")
+    groups = [g for g in overlap.linked_groups(ov) if len(g) > 1]
+    if groups:
+        g = groups[0]
+        frames = sum(int(ov.frames[ov.names.index(n)]) for n in g)
+        print(f"{len(groups)} groups of linked clips; the largest: {len(g)} clips, {frames} frames")
+    if pairs:
+        print(f"{'clip':<16} {'other':<16} {'shared':>7} {'longest':>8}  stretches (frames of clip -> offset in other)")
+    for p in pairs[: args.top or None]:
+        st = ", ".join(f"{i}-{j - 1}{o:+d}" for i, j, o in p.stretches[:4])
+        more = f", ... ({len(p.stretches)})" if len(p.stretches) > 4 else ""
+        print(f"{p.a:<16} {p.b:<16} {p.shared:>7} {p.longest:>8}  {st}{more}")
+
+
+def _check_overlap_args(args) -> None:
+    if not (np.isfinite(args.overlap_threshold) and args.overlap_threshold > 0):
+        raise KeydanceError(f"--overlap-threshold must be a positive number of cm, got {args.overlap_threshold}")
+    if args.min_run < 1:
+        raise KeydanceError(f"--min-run must be at least 1 frame, got {args.min_run}")
+
+
+def _check_prepare_args(args) -> None:
+    _check_overlap_args(args)
+    for name, v in (("--test-fraction", args.test_fraction), ("--val-fraction", args.val_fraction)):
+        if not (np.isfinite(v) and 0 <= v < 1):
+            raise KeydanceError(f"{name} must be in [0, 1), got {v}")
+    if not args.test_fraction + args.val_fraction < 1:
+        raise KeydanceError(f"--test-fraction and --val-fraction must sum to less than 1, got "
+                            f"{args.test_fraction + args.val_fraction:g}")
+    for name, v, lo in (("--margin", args.margin, 0), ("--min-piece", args.min_piece, 1),
+                        ("--split-candidates", args.split_candidates, 1)):
+        if v < lo:
+            raise KeydanceError(f"{name} must be at least {lo}, got {v}")
+    if args.split_candidates > 100000:
+        raise KeydanceError(f"--split-candidates must be at most 100000, got {args.split_candidates}")
+    if args.style_pattern:
+        import re
+
+        try:
+            re.compile(args.style_pattern)
+        except re.error as err:
+            raise KeydanceError(f"--style-pattern is not a regular expression ({err})") from None
 
 
 def register(sub) -> None:
@@ -133,6 +205,15 @@ def register(sub) -> None:
                     help="seeded candidate splits; the one whose cuts cost the fewest training frames is kept")
     pr.add_argument("--quiet", action="store_true")
     pr.set_defaults(func=_prepare)
+
+    o = sub.add_parser("overlap", help="the motion clips share: pairs of clips with a shared stretch of near-identical "
+                       "poses, their shared frames, longest runs and offsets")
+    o.add_argument("data", nargs="+", help="motion files or folders (any format convert reads)")
+    o.add_argument("--skeleton")
+    _overlap_args(o)
+    o.add_argument("--top", type=int, default=40, help="rows to print (0 = all)")
+    o.add_argument("--json", metavar="OUT", help="also write every pair and stretch as JSON")
+    o.set_defaults(func=_overlap)
 
 
 def _overlap_args(p) -> None:

@@ -85,7 +85,7 @@ def _evaluate(args) -> None:
     from keydance.evaluate.report import JSON_NAME, MARKDOWN_NAME, PLOT_NAME, save_report_folder
 
     run = evaluate_checkpoints(args.data, args.checkpoint or [], args.methods, args.lengths, stride=args.stride,
-                               split=args.split, follow=args.follow)
+                               split=args.split, follow=args.follow, group_by=args.group_by)
     print(f"{len(run['clips'])} clips: {', '.join(clip_stem(Path(c)) for c in run['clips'])}\n")
     print(run["markdown"])
     if args.out:
@@ -115,6 +115,9 @@ def register(sub) -> None:
     e.add_argument("--follow", choices=FOLLOW_CHOICES, default="on",
                    help="keydance rows with the velocity-factor following step, without it, or both "
                         "(both also adds RMI + follow rows; RMI alone is always the published method)")
+    e.add_argument("--group-by", metavar="REGEX",
+                   help="also a row per group of clips: the pattern's first group in each clip's name "
+                        "(for melody, the style letter: 'DANCE_([A-Z])_')")
     e.add_argument("--out", metavar="DIR")
     e.set_defaults(func=_evaluate)
 

@@ -36,9 +36,14 @@ def find_clips(paths: list[str | os.PathLike]) -> list[Path]:
         elif (p / "skeletons.json").is_file():
             found.append(p)
         else:
-            for root, dirs, files in os.walk(p):
+            seen = set()
+            for root, dirs, files in os.walk(p, followlinks=True):  # a linked clip folder counts
                 dirs.sort()
                 rootp = Path(root)
+                if rootp.resolve() in seen:  # a link back up the tree
+                    dirs[:] = []
+                    continue
+                seen.add(rootp.resolve())
                 if "skeletons.json" in files:
                     found.append(rootp)
                     dirs[:] = []
@@ -118,8 +123,15 @@ def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: 
     cache = Path(cache)
     if cache.exists() and not cache.is_dir():
         raise KeydanceError("cache path exists and is not a folder", cache)
+    made = [d for d in (cache, cache / "clips") if not d.exists()]
     (cache / "clips").mkdir(parents=True, exist_ok=True)
-    entries, reused, skel = _clip_entries(paths, cache, skeleton, progress)
+    try:
+        entries, reused, skel = _clip_entries(paths, cache, skeleton, progress)
+    except BaseException:
+        for d in reversed(made):  # a failed first run leaves no empty cache behind
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+        raise
     clips = load_clips(cache, dict(clips=entries))
     poses = [overlap.pose_vectors(c.features.local_positions) for c in clips]
     ov = _cached_overlap(cache, entries, poses, settings)
@@ -133,7 +145,9 @@ def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: 
             e.pop("excluded", None)
     index = dict(feature_version=FEATURE_VERSION, skeleton=skel.to_dict(), seed=settings.seed,
                  test_fraction=settings.test_fraction, val_fraction=settings.val_fraction,
-                 split_settings=asdict(settings), split_summary=sp.summary(), clips=entries)
+                 split_settings=asdict(settings), clips=entries,
+                 split_summary=dict(sp.summary(), pairs=sum(p.a < p.b for p in overlap.shared_pairs(ov)),
+                                    largest_group=max(len(g) for g in overlap.linked_groups(ov))))
     train = load_clips(cache, index, split="train")
     index["stats"] = _stats(train or load_clips(cache, index))
     with atomic_write(cache / INDEX, "w") as fh:

@@ -160,6 +160,24 @@ def shared_pairs(ov: Overlap) -> list[SharedPair]:
     return sorted(out, key=lambda p: (-p.shared, p.a, p.b))
 
 
+def linked_groups(ov: Overlap) -> list[list[str]]:
+    """The clips linked by shared stretches (connected components), largest first."""
+    parent = list(range(len(ov.names)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for p in shared_pairs(ov):
+        parent[root(ov.names.index(p.a))] = root(ov.names.index(p.b))
+    groups: dict[int, list[str]] = {}
+    for i, n in enumerate(ov.names):
+        groups.setdefault(root(i), []).append(n)
+    return sorted(groups.values(), key=lambda g: (-len(g), g))
+
+
 def groups_of(names: list[str], pattern: str | None) -> list[str]:
     """Each clip's group: the first group of ``pattern`` in its name, or "" (no pattern, no match)."""
     if not pattern:
@@ -186,7 +204,8 @@ def assign_clips(ov: Overlap, styles: list[str], test_fraction: float, val_fract
     frames, the validation clips the next. Distinct frames count a repeated stretch once: in the
     melody waltzes 40,758 frames hold 12,486 distinct ones, so a share of raw frames would hold
     out most of the waltz motion. A style of at least three clips gives each non-zero share at
-    least one clip; every style keeps at least one training clip."""
+    least one clip; every style keeps at least one training clip. Where no style is large enough
+for a share (a few clips), one clip of the whole goes to it while two or more stay in training."""
     out = {}
     for style in sorted(set(styles)):
         group = sorted(i for i, s in enumerate(styles) if s == style)
@@ -207,6 +226,13 @@ def assign_clips(ov: Overlap, styles: list[str], test_fraction: float, val_fract
             rest = rest[k:]
         for c in rest:
             out[ov.names[c]] = "train"
+    for split, fraction in (("test", test_fraction), ("val", val_fraction)):
+        train = [n for n in sorted(out) if out[n] == "train"]
+        if fraction > 0 and split not in out.values() and len(train) >= 2:
+            rng.shuffle(train)  # small data: one clip, from a style that keeps another if there is one
+            left = {s: sum(out[n] == "train" and st == s for n, st in zip(ov.names, styles)) for s in set(styles)}
+            style = dict(zip(ov.names, styles))
+            out[max(train, key=lambda n: left[style[n]] >= 2)] = split
     return out
 
 

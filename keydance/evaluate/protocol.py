@@ -64,17 +64,20 @@ def _prepare(motion: Motion) -> _Clip:
 
 def evaluate_method(predict_fn: PredictFn, clips: Sequence[Motion], lengths: Sequence[int] = LENGTHS, *,
                     stride: int = STRIDE, batch_size: int = 256, keep_transitions: bool = False,
-                    delta_v: float = DELTA_V, delta_r: float = DELTA_R) -> dict:
+                    delta_v: float = DELTA_V, delta_r: float = DELTA_R, groups: Sequence[str] | None = None) -> dict:
     """Score one method on clips at each transition length.
 
     Returns ``{"lengths": {N: metrics}, "average": metrics}`` where metrics is
     ``keydance.metrics.aggregate``'s dict (LRP, AVF, ART, mpjpe, foot_skate, foot_skate_gt,
     bone_error, key_error, g_v, g_r, count); "average" is the mean over lengths (count summed).
     With ``keep_transitions`` also ``"transitions": {N: {"clip": (n,), "k1": (n,), metric: (n,)}}``.
+    ``groups`` (a label per clip) adds ``"groups": {label: {"lengths", "average"}}``, the same
+    metrics pooled over that group's transitions.
     """
     prepared = [c if isinstance(c, _Clip) else _prepare(c) for c in clips]
     per_length: dict[int, dict] = {}
     kept: dict[int, dict] = {}
+    by_group: dict[str, dict[int, dict]] = {g: {} for g in sorted(set(groups or []))}
     for n in map(int, lengths):
         parts, clip_ids, starts = [], [], []
         for ci, clip in enumerate(prepared):
@@ -94,12 +97,18 @@ def evaluate_method(predict_fn: PredictFn, clips: Sequence[Motion], lengths: Seq
                 starts.append(k1)
         pooled = concat(parts)
         per_length[n] = aggregate(pooled, delta_v, delta_r)
+        ids = np.concatenate(clip_ids) if clip_ids else np.zeros(0, int)
+        for g in by_group:
+            mask = np.isin(ids, [i for i, label in enumerate(groups) if label == g])
+            by_group[g][n] = aggregate({k: v[mask] for k, v in pooled.items()}, delta_v, delta_r)
         log.info("N=%d: %d transitions, LRP %.2f, AVF %.3f, ART %.3f", n, per_length[n]["count"],
                  per_length[n]["LRP"], per_length[n]["AVF"], per_length[n]["ART"])
         if keep_transitions:
             kept[n] = {"clip": np.concatenate(clip_ids) if clip_ids else np.zeros(0, int),
                        "k1": np.concatenate(starts) if starts else np.zeros(0, int), **pooled}
     out: dict = {"lengths": per_length, "average": _average(per_length)}
+    if by_group:
+        out["groups"] = {g: {"lengths": pl, "average": _average(pl)} for g, pl in by_group.items()}
     if keep_transitions:
         out["transitions"] = kept
     return out
@@ -218,20 +227,44 @@ def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, spli
     return rows, skeleton, kept
 
 
+def clip_groups(files: Sequence[Path], pattern: str) -> list[str]:
+    """Each clip's group under ``--group-by``: the pattern's first group (or whole match) in the
+    clip's name; a clip it does not match is an error, never silently pooled elsewhere."""
+    try:
+        rx = re.compile(pattern)
+    except re.error as err:
+        raise KeydanceError(f"--group-by is not a regular expression ({err})") from None
+    out = []
+    for f in files:
+        m = rx.search(clip_stem(f))
+        if m is None:
+            raise KeydanceError(f"--group-by {pattern!r} does not match this clip's name", f)
+        out.append(m.group(1) if m.groups() else m.group(0))
+    return out
+
+
 def _score_files(files: Sequence[Path], methods: Mapping[str, PredictFn], lengths: Sequence[int], stride: int,
-                 protocol: dict, **load) -> dict:
-    """Load the clips (``load``: load_motion's skeleton, drop_joints), score every method: a run."""
+                 protocol: dict, group_by: str | None = None, **load) -> dict:
+    """Load the clips (``load``: load_motion's skeleton, drop_joints), score every method: a run.
+    With ``group_by`` every method also gets a row per group of clips, "NAME [GROUP]"."""
     from keydance.io import load_motion
 
+    groups = clip_groups(files, group_by) if group_by else None
     clips = [load_motion(f, **load) for f in files]
-    results = evaluate_methods(methods, clips, lengths, stride=stride)
+    scored = evaluate_methods(methods, clips, lengths, stride=stride, groups=groups)
+    results = {}
+    for name, res in scored.items():
+        results[name] = {k: v for k, v in res.items() if k != "groups"}
+        for g, gres in res.get("groups", {}).items():
+            results[f"{name} [{g}]"] = gres
     return {"clips": [str(f) for f in files], "protocol": protocol, "results": results,
             "markdown": format_markdown(results)}
 
 
 def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequence[str | os.PathLike] = (),
                          methods: Sequence[str] = DEFAULT_METHODS, lengths: Sequence[int] = LENGTHS, *,
-                         stride: int = STRIDE, split: str = "test", follow: str = "on") -> dict:
+                         stride: int = STRIDE, split: str = "test", follow: str = "on",
+                         group_by: str | None = None) -> dict:
     """Score checkpoints and the interpolation baselines on the clips under ``data``.
 
     Rows: "Interpolation" and "Interpolation + follow" where ``methods`` names them, then per
@@ -240,7 +273,8 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
     gives "RMI (LABEL)", and with ``"both"`` also "RMI (LABEL) + follow". ``split="test"`` keeps
     only the clips every checkpoint held out for testing, ``"val"`` its validation clips (where
     checkpoints and recipes are chosen), ``"all"`` every clip. Returns the run
-    ``{"clips", "protocol": {lengths, stride, split}, "results", "markdown"}``.
+    ``{"clips", "protocol": {lengths, stride, split}, "results", "markdown"}``. ``group_by`` (a
+    regular expression on clip names) adds a row per group beside each overall row.
     """
     for name in methods:
         if name not in METHODS:
@@ -263,8 +297,8 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
         if not files:
             which = "test" if split == "test" else "validation"
             raise KeydanceError(f"none of the checkpoint's {which} clips is in --data (use --split all)")
-    protocol = {"lengths": list(lengths), "stride": stride, "split": split}
-    return _score_files(files, rows, lengths, stride, protocol, skeleton=skeleton)
+    protocol = {"lengths": list(lengths), "stride": stride, "split": split, "group_by": group_by}
+    return _score_files(files, rows, lengths, stride, protocol, group_by, skeleton=skeleton)
 
 
 def run_evaluation(paths: Sequence[str | os.PathLike], methods: Mapping[str, PredictFn] | None = None,
