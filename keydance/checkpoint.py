@@ -137,16 +137,42 @@ def _source_name(path: Path) -> str:
     return f"{path.parent.name}/{path.name}" if path.stem.startswith("checkpoint") else path.name
 
 
-def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
+def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, example: str | os.PathLike | None = None,
+                    example_start: int = 0) -> dict:
     """A copy of a checkpoint for shipping: everything but the optimiser state (which only
-    ``--resume`` needs), so the file is a third of the size."""
+    ``--resume`` needs), so the file is a third of the size. ``example``: a clip whose stretch from
+    ``example_start`` becomes the demo's example (``example_from``) in place of the training clip's."""
     if Path(dst).resolve() == Path(src).resolve():
         raise KeydanceError("the slim copy would overwrite its input; write it to a new file", dst)
     ck = load_checkpoint(src)
     ck = {k: v for k, v in ck.items() if k != "optimizer"}
     ck["slim_of"] = {"step": ck.get("step"), "source": _source_name(Path(src))}
+    if example is not None:
+        ck["examples"] = example_from(ck, example, example_start)
     save_checkpoint(ck, dst)
     return ck
+
+
+def example_from(ck: dict, clip: str | os.PathLike, start: int = 0, frames: int = 300) -> dict:
+    """The demo's example: ``frames`` frames of ``clip`` from ``start`` (global cm positions),
+    with the clip's name and the split the checkpoint put it in ("test" for an honest demo)."""
+    import torch
+
+    from keydance.evaluate.protocol import clip_stem
+    from keydance.io import load_motion
+    from keydance.skeleton import Skeleton
+
+    skel = Skeleton.from_dict(ck["skeleton"])
+    motion = load_motion(clip, skeleton=skel.name)
+    name = clip_stem(Path(clip))
+    split = (ck.get("split") or {}).get(name)
+    if split is None:
+        raise KeydanceError("the clip is not in the checkpoint's split (its clips are named by file or folder)", clip)
+    if not 0 <= start <= motion.num_frames - 11:
+        raise KeydanceError(f"--example-start must be in [0, {motion.num_frames - 11}] for this clip, got {start}", clip)
+    pos = motion.select(skel.joints)[start:start + frames]
+    return {"name": name, "split": split, "start": int(start),
+            "positions": torch.tensor(pos, dtype=torch.float32), "fps": float(motion.fps)}
 
 
 def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:

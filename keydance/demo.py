@@ -1,7 +1,7 @@
 """``keydance demo``: a dance from nothing but the shipped model.
 
-The checkpoint carries a stretch of one training clip (``ck["examples"]``: name and (300, J, 3)
-global positions). The demo takes three of its frames as keyframes (0, L, 2L with L = 100 by
+The checkpoint carries a stretch of one clip (``ck["examples"]``: name, the split it belongs to,
+and (300, J, 3) global positions); a shipped model's is a test clip (``keydance slim --example``). The demo takes three of its frames as keyframes (0, L, 2L with L = 100 by
 default), the clip's own root path and velocity factors as controls, and writes the dance and
 its pictures into one folder.
 """
@@ -57,7 +57,15 @@ def run_demo(checkpoint: str | os.PathLike | None = None, out: str | os.PathLike
     written = [result.save(out / f"demo{ext}") for ext in exts]
     written += write_previews(result, gif=out / "demo.gif" if gif else None, html=out / "demo.html", plots=out)
     (out / "summary.txt").write_text(
-        f"keyframes: frames 0, {n}, {2 * n} of training clip {ex.get('name', '?')}; controls: its own root path "
-        f"and velocity factors\n" + "\n".join(summary_lines(result)) + "\n")
+        f"keyframes: frames {_frames(ex, n)} of {_SPLIT_NAMES.get(ex.get('split', 'train'), 'a')} clip "
+        f"{ex.get('name', '?')}; controls: its own root path and velocity factors\n" + "\n".join(summary_lines(result)) + "\n")
     written.append(out / "summary.txt")
     return written
+
+
+_SPLIT_NAMES = {"train": "training", "val": "validation", "test": "test"}
+
+
+def _frames(ex: dict, n: int) -> str:
+    k = int(ex.get("start", 0))
+    return f"{k}, {k + n}, {k + 2 * n}"

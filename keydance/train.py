@@ -508,4 +508,6 @@ def _examples(clips, skel: Skeleton, index: dict, frames: int = 300) -> dict:
     pos = positions_from_features(f.root_position[:n].astype(np.float64), f.facing_angle[:n].astype(np.float64),
                                   f.local_positions[:n].astype(np.float64), skel.root_index)
     fps = next((float(e["fps"]) for e in index["clips"] if e["name"] == c.name and "fps" in e), 30.0)
-    return {"name": c.name, "positions": torch.tensor(pos, dtype=torch.float32), "fps": fps}
+    start = c.piece[0] if c.piece else 0
+    return {"name": c.name, "split": "train", "start": start, "positions": torch.tensor(pos, dtype=torch.float32),
+            "fps": fps}

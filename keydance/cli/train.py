@@ -8,14 +8,21 @@ from pathlib import Path
 
 from keydance.errors import KeydanceError
 from keydance.model.config import ABLATIONS
+from keydance.settings import COUNT, SEED, THREADS, Range
+
+#: --max-minutes: above 0, at most a year
+MINUTES = Range(0, 525600, lo_open=True)
+#: an averaging weight
+WEIGHT = Range(0, 1)
 
 
 def _train(args) -> None:
-    import torch
+    from keydance.settings import check_device, check_threads
 
-    torch.set_num_threads(args.threads) if args.threads else None
-    if args.max_minutes is not None and not args.max_minutes > 0:
-        raise KeydanceError(f"--max-minutes must be a positive number of minutes, got {args.max_minutes}")
+    check_threads(args.threads)
+    check_device(args.device)
+    if args.max_minutes is not None:
+        MINUTES.check("--max-minutes", args.max_minutes)
     if args.reference_step:
         from keydance.model import use_reference_step
 
@@ -57,14 +64,14 @@ def _plot_training(args) -> None:
 def _average(args) -> None:
     from keydance.checkpoint import average_checkpoints, averaged_of_text
 
-    out = average_checkpoints(args.checkpoints, args.output, weights=args.weights)
+    out = average_checkpoints(args.checkpoints, args.output, weights=args.weights, force=args.force)
     print(f"{args.output}: the average of {averaged_of_text(out)}")
 
 
 def _slim(args) -> None:
     from keydance.checkpoint import slim_checkpoint
 
-    ck = slim_checkpoint(args.checkpoint, args.output)
+    ck = slim_checkpoint(args.checkpoint, args.output, args.example, args.example_start, force=args.force)
     print(f"{args.output}: step {ck.get('step')} of {Path(args.checkpoint).name}, without the optimiser state "
           f"({Path(args.output).stat().st_size / 1e6:.1f} MB)")
 
@@ -77,15 +84,15 @@ def register(sub) -> None:
     t.add_argument("--config", help="TOML or JSON file of overrides, e.g. {\"train\": {\"lr\": 0.001}}")
     t.add_argument("--data", nargs="+", required=True, help="data folders, clips or a prepared cache")
     t.add_argument("--out", required=True, metavar="RUN")
-    t.add_argument("--max-steps", type=int)
-    t.add_argument("--max-minutes", type=float, metavar="M",
-                   help="stop after M minutes of wall clock, saving checkpoint-last (go on with --resume)")
+    t.add_argument("--max-steps", type=COUNT.arg, help=COUNT.help("stop after this many steps"))
+    t.add_argument("--max-minutes", type=MINUTES.arg, metavar="M",
+                   help=MINUTES.help("stop after M minutes of wall clock, saving checkpoint-last (go on with --resume)"))
     t.add_argument("--resume", action="store_true")
     t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    t.add_argument("--seed", type=int)
+    t.add_argument("--seed", type=SEED.arg, help=SEED.help("the config's train.seed"))
     t.add_argument("--ablation", choices=ABLATIONS)
     t.add_argument("--skeleton")
-    t.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
+    t.add_argument("--threads", type=THREADS.arg, default=0, help=THREADS.help("torch CPU threads (0 = torch's default)"))
     t.add_argument("--quiet", action="store_true")
     t.add_argument("--init-from", metavar="CK",
                    help="start from this checkpoint's weights with a fresh optimiser and step count (a fine-tune; "
@@ -107,13 +114,21 @@ def register(sub) -> None:
     a = sub.add_parser("average", help="a weight average of checkpoints fine-tuned from the same start "
                                        "(a \"model soup\"; the shipped melody.pt is one)")
     a.add_argument("checkpoints", nargs="+", metavar="CK")
-    a.add_argument("-o", "--output", required=True, metavar="OUT", help="the averaged checkpoint (a new file)")
-    a.add_argument("--weights", nargs="+", type=float, metavar="W",
-                   help="one weight per checkpoint, non-negative, summing to 1 (default: uniform)")
+    a.add_argument("-o", "--output", required=True, metavar="OUT",
+                   help="the averaged checkpoint (a new file, or an earlier average)")
+    a.add_argument("--weights", nargs="+", type=WEIGHT.arg, metavar="W",
+                   help="one weight per checkpoint, each in [0, 1], summing to 1 (default: uniform)")
+    a.add_argument("--force", action="store_true", help="replace an existing file that is not an earlier average")
     a.set_defaults(func=_average)
 
     s = sub.add_parser("slim", help="a checkpoint without its optimiser state, for shipping (a third of the size)")
     s.add_argument("checkpoint", metavar="CK")
-    s.add_argument("-o", "--output", required=True, metavar="OUT")
+    s.add_argument("-o", "--output", required=True, metavar="OUT",
+                   help="the slim copy (a new file, or an earlier slim copy)")
+    s.add_argument("--force", action="store_true", help="replace an existing file that is not an earlier slim copy")
+    s.add_argument("--example", metavar="CLIP",
+                   help="the demo's keyframes and controls from this clip of the checkpoint's split (a test clip "
+                        "for an honest demo) instead of a training clip")
+    s.add_argument("--example-start", type=int, default=0, metavar="K", help="the example's first frame in CLIP")
     s.set_defaults(func=_slim)
 
