@@ -1,8 +1,7 @@
 """Time to quality: the shipped model's training recipe against the fast one, on this machine.
 
 Both runs train the same `cpu` preset network (topology and widths unchanged) on the same
-prepared data with the same seed. The baseline is the recipe the first shipped `melody.pt` was
-trained with (``configs/melody-prior.json``: the full length curriculum of 66 epochs of 16
+prepared data with the same seed. The baseline is the plain recipe (``configs/melody-prior.json``: the full length curriculum of 66 epochs of 16
 batches of 64, constant lr 1e-3, validation after every epoch) on the plain step
 (``--reference-step``), one process of one thread. The new recipe
 (``configs/melody-fast-compiled.json``): the same curriculum and effective batch of 64, as 2

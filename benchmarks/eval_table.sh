@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The README's comparison (Tables 2-4 rebuilt for the melody data): every row of
+# The comparison of docs/evaluation.md (Tables 2-4 rebuilt for the melody data): every row of
 # benchmarks/train_table.sh plus the shipped model and the interpolation baselines, each
 # keydance model with and without the velocity-factor following step (RMI as published and
 # with the step), on the melody test split. Two `keydance evaluate` runs in parallel (one
@@ -7,31 +7,26 @@
 #   bash benchmarks/eval_table.sh [RUNS_DIR] [OUT_DIR]
 # BUDGET=full scores the rows of `BUDGET=full bash benchmarks/train_table.sh` (each row's
 # checkpoint-best.pt, chosen on the validation clips) one row at a time, as each finishes, into
-# docs/eval-table-full/rows/ROW (the baselines and the shipped model into rows/baselines), copies
-# each row's training log to docs/eval-table-full/curves/ROW-metrics.jsonl with its plot, and
-# merges whatever rows are scored into docs/eval-table-full/results.md. A row scored already is
-# not scored again (delete its folder to redo it); a row still training is left for later.
+# OUT_DIR/rows/ROW (the baselines and the shipped model into rows/baselines), copies each row's
+# training log to OUT_DIR/curves/ROW-metrics.jsonl with its plot, and merges whatever rows are
+# scored into OUT_DIR/results.md. A row scored already is not scored again (delete its folder to
+# redo it); a row still training (no RUNS_DIR/ROW/finished) is left for later.
 set -euo pipefail
 budget=${BUDGET:-quarter}
 py=${PYTHON:-.venv/bin/python}
 data=../shared/data/melody
 ev() { OMP_NUM_THREADS=1 $py -m keydance evaluate --follow both --data "$data" "$@"; }
 if [ "$budget" = full ]; then
-  runs=${1:-runs/table-full}; out=${2:-docs/eval-table-full}
+  runs=${1:-runs/table-full}; out=${2:-$runs/eval}
   rows=(whole one_lstm condition_fc one_decoder no_vfac no_key_loss rmi)
   mkdir -p "$out/rows" "$out/curves"
   if [ ! -f "$out/rows/baselines/results.json" ]; then
     ev --methods interpolation interpolation+follow model --checkpoint checkpoints/melody.pt \
       --out "$out/rows/baselines" > "$out/rows/baselines.log" 2>&1
   fi
-  states=$($py benchmarks/table_state.py status "$runs" --docs "$out")  # once: it reads every row's checkpoint
   for name in "${rows[@]}"; do
     [ -f "$out/rows/$name/results.json" ] && continue
-    state=$(sed -n "s/^$name: //p" <<< "$states")
-    case $state in
-      finished*) ;;
-      *) echo "$name: $state, not scored"; continue ;;
-    esac
+    if [ ! -f "$runs/$name/finished" ]; then echo "$name: not finished, not scored"; continue; fi
     cp "$runs/$name/metrics.jsonl" "$out/curves/$name-metrics.jsonl"
     $py -m keydance plot-training "$out/curves/$name-metrics.jsonl" -o "$out/curves/$name.png" \
       | sed -n 1p > "$out/curves/$name-convergence.txt"
@@ -44,7 +39,7 @@ if [ "$budget" = full ]; then
   $py benchmarks/merge_eval.py "$out" "${parts[@]}"
   exit 0
 fi
-runs=${1:-runs/table}; out=${2:-docs/eval-table}; ck=checkpoint-last.pt
+runs=${1:-runs/table}; out=${2:-$runs/eval}; ck=checkpoint-last.pt
 mkdir -p "$out"
 ev --methods interpolation interpolation+follow model --checkpoint checkpoints/melody.pt \
   "$runs"/{whole,one_lstm,condition_fc}/$ck --out "$out/part-a" > "$runs/eval-a.log" 2>&1 &

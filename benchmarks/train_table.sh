@@ -1,23 +1,21 @@
 #!/usr/bin/env bash
-# Train every row of the README's comparison table (Tables 2-4) with one matched budget.
+# Train every row of the comparison table (Tables 2-4, docs/evaluation.md) with one matched budget.
 #   bash benchmarks/train_table.sh [CACHE_OR_DATA] [RUNS_DIR]
 # BUDGET=quarter (default): the cpu preset, 4 batches of 64 per curriculum epoch (264 steps, a
-#   quarter of the first melody model's 1,056), the interpolation prior on, seed 0, no validation
+#   quarter of the plain recipe's 1,056), the interpolation prior on, seed 0, no validation
 #   during training (each row is its checkpoint-last.pt, so no run picks its best step on the
-#   test clips). Two runs at a time, one thread each. rmi_1056 is RMI at the first model's budget.
-# BUDGET=full: four times the first model's budget, 4,224 steps of 2 x 32 (configs/table-full.json:
+#   test clips). Two runs at a time, one thread each. rmi_1056 is RMI at the plain recipe's budget.
+# BUDGET=full: four times the plain recipe's budget, 4,224 steps of 2 x 32 (configs/table-full.json:
 #   the compiled recipe, configs/melody-fast-compiled.json: its curriculum, peak lr 2e-3 and cosine
 #   from step 1,056, L_vfac in 3 cm/frame; RMI configs/table-full-rmi-1proc.json, the same schedule
 #   and global batch in one process;
 #   docs/training.md says why not L_vfac in 1 cm/frame), validation on the validation clips every 96
 #   steps, each row its checkpoint-best.pt. One row at a time on both cores (torchrun, 2
-#   processes of one thread): about two hours a row on the 2-core CPU (the README has the
-#   measured times). A stopped row resumes where it stopped. ROWS="whole no_vfac" picks rows;
-#   MAX_STEPS=N stops each row at step N (a smoke test); MAX_MINUTES=M stops each row after M
-#   minutes with checkpoint-last saved (run the script again to resume it). The table outlasts a
-#   session: `python benchmarks/table_state.py save` packs the row in progress into
-#   checkpoints/resume/table-full.tar (commit it), which this script unpacks first; rows already
-#   scored by `BUDGET=full bash benchmarks/eval_table.sh` (docs/eval-table-full/rows) are skipped.
+#   processes of one thread): about two hours a row on the 2-core CPU. A stopped row resumes
+#   where it stopped. ROWS="whole no_vfac" picks rows; MAX_STEPS=N stops each row at step N (a
+#   smoke test); MAX_MINUTES=M stops each row after M minutes with checkpoint-last saved (run the
+#   script again to resume it); rows already scored by `BUDGET=full bash benchmarks/eval_table.sh`
+#   (RUNS_DIR/eval/rows) are skipped.
 set -euo pipefail
 budget=${BUDGET:-quarter}
 data=${1:-cache/melody}
@@ -36,7 +34,7 @@ fi
 resume_flag() { [ -f "$1/checkpoint-last.pt" ] && echo --resume || true; }
 run_full() {
   name=$1
-  if [ -f "docs/eval-table-full/rows/$name/results.json" ]; then echo "$name: scored already, skipped"; return 0; fi
+  if [ -f "$runs/eval/rows/$name/results.json" ]; then echo "$name: scored already, skipped"; return 0; fi
   train=(-m keydance train --preset cpu --data "$data" --out "$runs/$name" --threads 1 --quiet
          $(resume_flag "$runs/$name") ${MAX_STEPS:+--max-steps $MAX_STEPS} ${MAX_MINUTES:+--max-minutes $MAX_MINUTES})
   # Both cores on one row: two DDP processes of one thread (the measured fastest layout here).
@@ -49,6 +47,8 @@ run_full() {
     whole) "${ddp[@]}" --config configs/table-full.json ;;
     *) "${ddp[@]}" --config configs/table-full.json --ablation "$name" ;;
   esac > "$runs/$name.log" 2>&1 || rc=$?
+  # A row is finished when its whole schedule ran (not stopped by MAX_STEPS or MAX_MINUTES).
+  if [ "$rc" = 0 ] && [ -z "${MAX_STEPS:-}${MAX_MINUTES:-}" ]; then touch "$runs/$name/finished"; fi
   echo "$name done ($rc)"
   return $rc
 }
@@ -71,7 +71,6 @@ run_one() {
   echo "$name done ($?)"
 }
 if [ "$budget" = full ]; then
-  $py benchmarks/table_state.py restore "$runs"
   for name in "${jobs[@]}"; do run_full "$name"; done
 else
   export -f run_one resume_flag; export data runs py

@@ -113,8 +113,7 @@ def test_melody_dance_to_bvh_read_back_by_two_readers(checkpoint, clip, tmp_path
         print(f"melody dance .bvh read by {name}: generated positions {gen:.3f} cm, keyframes {key:.3f} cm "
               f"(mean per joint; max {np.linalg.norm(back - r.positions, axis=-1).max():.2f}); the dance's "
               f"bones differ from the clip's medians by {noise:.3f} cm")
-        # the rig's error follows the generated dance: 1.284 cm with the first shipped melody.pt, 1.540
-        # (bones 1.309 cm off) with the one shipped on 2026-12-13
+        # the rig's error follows the generated dance's bone noise, so the bound is a ratio of it
         assert gen < NOISE_RATIO * noise and gen < 2.0
         assert key < 1.5  # 1.310 cm measured: the keyframes' own bones are off their clip's medians
     ref = median_bone_lengths(clip.select(skel.joints), skel)
