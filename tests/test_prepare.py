@@ -48,6 +48,14 @@ def test_prepare_split_stats_and_reuse(tmp_path):
     assert len({c.name for c in train}) == 3
     assert len(load_clips(cache, split="test")) == len(load_clips(cache, split="val")) == 1
     assert sum(c.features.num_frames for c in train) == index["split_summary"]["train_frames"]
+    # training pieces are the clip's frames outside its excluded ranges, features as sliced from the clip
+    full = {c.name: c for c in load_clips(cache, index)}
+    excluded = {c["name"]: c.get("excluded", []) for c in clips}
+    assert any(excluded.values())  # the cha-cha clips share their closing stretch
+    for piece in train:
+        i, j = piece.piece or (0, full[piece.name].features.num_frames)
+        assert all(j <= a or i >= b for a, b in excluded[piece.name])
+        np.testing.assert_array_equal(piece.features.local_positions, full[piece.name].features.local_positions[i:j])
     stats = index["stats"]
     for key in ("velocity_factors", "root_position", "local_positions"):
         cat = np.concatenate([getattr(c.features, key) for c in train]).astype(np.float64)
