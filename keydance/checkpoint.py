@@ -6,6 +6,7 @@ hands a loaded one to the model registry."""
 from __future__ import annotations
 
 import io
+import math
 import os
 import pickle
 import re
@@ -94,6 +95,21 @@ def _check_contents(ck, path: Path) -> None:
                             f"reads {FEATURE_VERSION}", path)
 
 
+def _check_checkpoint_output(dst, srcs, force: bool, mark: str) -> None:
+    """``keydance.outputs.check_outputs`` for a derived checkpoint: an existing ``dst`` may be
+    replaced if it is a keydance checkpoint carrying ``mark`` (an earlier output of the same tool)."""
+    from keydance.outputs import check_outputs
+
+    def earlier(path: Path) -> bool:
+        try:
+            return mark in _read_weights_only(path, "cpu")
+        except (KeydanceError, TypeError):
+            return False
+
+    check_outputs([dst], srcs, force=force, recognise=earlier,
+                  kind=f"an earlier {'average' if mark == 'averaged_of' else 'slim copy'}")
+
+
 def build_model(ck: dict):
     """The network of a loaded checkpoint, weights loaded, in eval mode: (net, config, skeleton).
     The model family is the registry's for the config's kind (``keydance.model.registry``); the
@@ -112,9 +128,9 @@ _MEASURED = ("_mean", "_std", "part_weights", "bone_index", "contact_index")
 def checkpoint_info(path: str | os.PathLike) -> dict:
     ck = load_checkpoint(path)
     params = sum(v.numel() for k, v in ck["model"].items() if not k.endswith(_MEASURED))
-    info = {"file": str(path), "step": ck.get("step"), "epoch": ck.get("epoch"),
+    info = {"file": str(path), **({"version": ck["version"]} if ck.get("version") else {}), "step": ck.get("step"), "epoch": ck.get("epoch"),
             "preset": ck["config"].get("preset"), "ablation": ck["config"].get("ablation"),
-            "skeleton": ck.get("skeleton", {}).get("name"), "parameters": int(params),
+            "skeleton": ck.get("skeleton", {}).get("name"), "joint_names": _joint_names(ck), "parameters": int(params),
             "feature_version": ck.get("feature_version"), "curriculum": ck.get("curriculum"),
             "best_val": ck.get("best_val"), "wall_time_s": ck.get("wall_time_s"), "machine": ck.get("machine")}
     if ck.get("split"):
@@ -124,6 +140,14 @@ def checkpoint_info(path: str | os.PathLike) -> dict:
     if ck.get("slim_of"):
         info["slim_of"] = f"{ck['slim_of']['source']} (step {ck['slim_of']['step']})"
     return info
+
+
+def _joint_names(ck: dict) -> list[str] | None:
+    """The skeleton's joint names (what a bone map may name, blender/keydance_blender), or None."""
+    try:
+        return [str(e[0]) for e in ck["skeleton"]["joints"]]
+    except (KeyError, TypeError, IndexError):
+        return None
 
 
 def averaged_of_text(ck: dict) -> str:
@@ -138,17 +162,21 @@ def _source_name(path: Path) -> str:
 
 
 def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, example: str | os.PathLike | None = None,
-                    example_start: int = 0) -> dict:
+                    example_start: int = 0, force: bool = False, version: str | None = None) -> dict:
     """A copy of a checkpoint for shipping: everything but the optimiser state (which only
     ``--resume`` needs), so the file is a third of the size. ``example``: a clip whose stretch from
-    ``example_start`` becomes the demo's example (``example_from``) in place of the training clip's."""
+    ``example_start`` becomes the demo's example (``example_from``) in place of the training clip's.
+    An existing ``dst`` that is not an earlier slim copy is refused unless ``force``."""
     if Path(dst).resolve() == Path(src).resolve():
         raise KeydanceError("the slim copy would overwrite its input; write it to a new file", dst)
+    _check_checkpoint_output(dst, [src], force, "slim_of")
     ck = load_checkpoint(src)
     ck = {k: v for k, v in ck.items() if k != "optimizer"}
     ck["slim_of"] = {"step": ck.get("step"), "source": _source_name(Path(src))}
     if example is not None:
         ck["examples"] = example_from(ck, example, example_start)
+    if version is not None:
+        ck["version"] = str(version)  # the name a shipped model goes by (its card's title)
     save_checkpoint(ck, dst)
     return ck
 
@@ -158,13 +186,12 @@ def example_from(ck: dict, clip: str | os.PathLike, start: int = 0, frames: int 
     with the clip's name and the split the checkpoint put it in ("test" for an honest demo)."""
     import torch
 
-    from keydance.evaluate.protocol import clip_stem
     from keydance.io import load_motion
     from keydance.skeleton import Skeleton
 
     skel = Skeleton.from_dict(ck["skeleton"])
     motion = load_motion(clip, skeleton=skel.name)
-    name = clip_stem(Path(clip))
+    name = Path(clip).name if Path(clip).is_dir() else Path(clip).stem  # as splits name clips
     split = (ck.get("split") or {}).get(name)
     if split is None:
         raise KeydanceError("the clip is not in the checkpoint's split (its clips are named by file or folder)", clip)
@@ -175,13 +202,15 @@ def example_from(ck: dict, clip: str | os.PathLike, start: int = 0, frames: int 
             "positions": torch.tensor(pos, dtype=torch.float32), "fps": float(motion.fps)}
 
 
-def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:
+def average_checkpoints(srcs, dst: str | os.PathLike, weights=None, force: bool = False) -> dict:
     """A weight average ("model soup", Wortsman et al. 2022) of checkpoints of one network
     fine-tuned from the same start: each learned tensor the weighted mean of the inputs', the
     normalisation statistics and index buffers (which must be equal) kept. Written slim (no
     optimiser state: it is a model to evaluate or ship, not to resume); the rest of the first
     checkpoint's contents (config, split, skeleton, examples) kept, the inputs named in
-    ``averaged_of``."""
+    ``averaged_of``. Weights: finite, non-negative, summing to 1. An existing ``dst`` that is not
+    an earlier average is refused unless ``force``; an average with a NaN or infinite weight
+    (from an input's) is never written."""
     import torch
 
     srcs = [Path(s) for s in srcs]
@@ -190,9 +219,11 @@ def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:
     if Path(dst).resolve() in {s.resolve() for s in srcs}:
         raise KeydanceError("the average would overwrite one of its inputs; write it to a new file", dst)
     weights = [1.0 / len(srcs)] * len(srcs) if weights is None else [float(w) for w in weights]
-    if len(weights) != len(srcs) or min(weights) < 0 or abs(sum(weights) - 1.0) > 1e-6:
+    if (len(weights) != len(srcs) or not all(math.isfinite(w) for w in weights) or min(weights) < 0
+            or abs(sum(weights) - 1.0) > 1e-6):
         raise KeydanceError(f"averaging weights must be {len(srcs)} non-negative numbers that sum to 1, "
                             f"got {weights}", dst)
+    _check_checkpoint_output(dst, srcs, force, "averaged_of")
     cks = [load_checkpoint(s) for s in srcs]
     first = cks[0]
     kept = [k for k, v in first["model"].items() if k.endswith(_MEASURED) or not v.is_floating_point()]
@@ -213,6 +244,10 @@ def average_checkpoints(srcs, dst: str | os.PathLike, weights=None) -> dict:
              sum(w * ck["model"][k].double() for w, ck in zip(weights, cks)).to(v.dtype)
              for k, v in first["model"].items()}
     out = {k: v for k, v in first.items() if k not in ("optimizer", "slim_of")}
+    bad = [k for k, v in model.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise KeydanceError(f"the average has NaN or infinite weights ({len(bad)} tensors, e.g. {bad[0]}): an input's "
+                            "are not finite; nothing was written", dst)
     out["model"] = model
     out["best_val"] = None
     out["averaged_of"] = [{"source": _source_name(s), "step": ck.get("step"), "weight": w}

@@ -99,7 +99,15 @@ def open_run(out: str, resume: bool, dist: Distributed):
     run = Path(out)
     lock = None
     if dist.main:
-        run.mkdir(parents=True, exist_ok=True)
+        from keydance.outputs import check_new_folder
+
+        if run.exists() and not run.is_dir():
+            raise KeydanceError("--out names an existing file; a run is a folder (choose a new name)", run)
+        check_new_folder(run)  # its nearest existing folder can be written: nothing is made before
+        try:
+            run.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise KeydanceError(f"cannot make the run folder ({err.strerror or err})", run) from None
         lock = hold_run_lock(run)
         for stale in run.glob(".checkpoint-*.pt.*.tmp"):  # half-written by a killed run
             stale.unlink(missing_ok=True)

@@ -313,11 +313,19 @@ def test_data_with_no_usable_clip_is_an_error(tmp_path):
         assert not (run / "checkpoint-last.pt").exists()
 
 
-def test_non_finite_loss_stops_with_the_step_and_term(tiny, tmp_path):
+def _allow_exploding_lr(monkeypatch) -> None:
+    """These tests need a run whose weights blow up: lr 1e30, which the config's range refuses."""
+    from keydance.model import config
+
+    monkeypatch.setitem(config.CONFIG_RANGES, "train.lr", config.Range(0, 1e31, lo_open=True))
+
+
+def test_non_finite_loss_stops_with_the_step_and_term(tiny, tmp_path, monkeypatch):
     """lr 1e30 blows the weights up at the first update; the next loss is not finite. Training
     stops with one line naming the step and the loss term, and checkpoint-last.pt still loads."""
     from keydance.checkpoint import load_checkpoint
 
+    _allow_exploding_lr(monkeypatch)
     folder, cache, _ = tiny
     cfg = tmp_path / "explode.json"
     cfg.write_text(json.dumps({**TINY, "train": {**TINY["train"], "lr": 1e30, "grad_clip": 0}}))
@@ -333,7 +341,8 @@ def test_non_finite_loss_stops_with_the_step_and_term(tiny, tmp_path):
     assert ck["step"] == step - 1  # the last step whose loss was finite
 
 
-def test_non_finite_loss_names_a_component_term(tiny, tmp_path):
+def test_non_finite_loss_names_a_component_term(tiny, tmp_path, monkeypatch):
+    _allow_exploding_lr(monkeypatch)
     folder, cache, _ = tiny
     cfg = tmp_path / "explode.json"
     cfg.write_text(json.dumps({**TINY, "train": {**TINY["train"], "lr": 1e30, "grad_clip": 0}}))

@@ -107,6 +107,13 @@ def test_the_split_is_deterministic_for_a_seed_and_kept_per_style():
     assert a.cost == 0 or any(a.split[n] != "train" for n in ("DANCE_W_0", "DANCE_W_5"))
 
 
+def test_a_short_clip_with_nothing_cut_stays_whole():
+    keep = np.ones(80, bool)
+    np.testing.assert_array_equal(ov._drop_short(keep, 152), keep)
+    keep[:10] = False
+    assert not ov._drop_short(keep, 152).any()
+
+
 def test_used_frames_and_pieces():
     assert ov.pieces(10, [[2, 4], [7, 8]]) == [(0, 2), (4, 7), (8, 10)]
     assert ov.used_mask(5, None).all()

@@ -14,6 +14,7 @@ so the file is Y up; the result is imported with the default axes, which turns i
 from __future__ import annotations
 
 import itertools
+import json
 import os
 import shutil
 import subprocess
@@ -21,16 +22,13 @@ import tempfile
 from dataclasses import dataclass, field
 
 import bpy
-import tomllib
 from bpy_extras.io_utils import axis_conversion
+
+from .bonemap import FillError, parse_bone_map
 
 MIN_LENGTH, MAX_LENGTH = 5, 400  # keydance's limits per segment
 PARTS = ("trunk", "left_arm", "right_arm", "left_leg", "right_leg")  # keydance's body parts
 TRANSFORM_PATHS = ("location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle")
-
-
-class FillError(Exception):
-    """A problem to show the user in one line; nothing was changed."""
 
 
 @dataclass
@@ -111,36 +109,39 @@ def check_request(obj, scene) -> list[int]:
     return frames
 
 
-def load_bone_map(path: str, obj) -> dict[str, str]:
-    """{armature bone: checkpoint joint} from a TOML file of ``joint = "bone"`` pairs (at the top
-    level or under ``[bones]``); bones it does not name keep their own names. FillError for a file
-    that is missing or not TOML, a value that is not a name, or a bone the armature lacks."""
+def load_bone_map(path: str, obj, joints=None) -> dict[str, str]:
+    """{armature bone: checkpoint joint} from a TOML file of ``joint = "bone"`` pairs (all at the
+    top level or all under ``[bones]``); bones it does not name keep their own names. FillError
+    (``bonemap.parse_bone_map``) for a file that is missing, not UTF-8 or not TOML, mixes the two
+    layouts, holds a value that is not a name or a joint name that would break a BVH line, names
+    a bone the armature lacks, or (``joints``: the checkpoint's) a joint the skeleton lacks."""
     if not path:
         return {}
     path = bpy.path.abspath(path)
     try:
         with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
+            data = fh.read()
     except OSError as e:
         raise FillError(f"bone map {path}: {e.strerror or e}") from e
-    except tomllib.TOMLDecodeError as e:
-        raise FillError(f"bone map {path}: not TOML ({e})") from e
-    pairs = doc["bones"] if isinstance(doc.get("bones"), dict) else doc
-    for ours, theirs in pairs.items():
-        if not isinstance(theirs, str):
-            raise FillError(f'bone map {path}: {ours} must be a bone name in quotes ({ours} = "BoneName")')
-    renamed = {theirs: ours for ours, theirs in pairs.items()}
-    if len(renamed) < len(pairs):
-        twice = sorted({t for t in pairs.values() if list(pairs.values()).count(t) > 1})
-        raise FillError(f"bone map {path}: bone {twice[0]!r} is mapped to more than one joint")
-    missing = [b for b in renamed if b not in obj.data.bones]
-    if missing:
-        raise FillError(f"bone map {path}: armature '{obj.name}' has no bone named {', '.join(missing[:5])}")
-    final = [renamed.get(b.name, b.name) for b in obj.data.bones]
-    clash = sorted({n for n in final if final.count(n) > 1})
-    if clash:
-        raise FillError(f"bone map {path}: two bones would be named {clash[0]!r} (map or rename the other)")
-    return renamed
+    return parse_bone_map(data, path, [b.name for b in obj.data.bones], obj.name, joints)
+
+
+def checkpoint_joints(executable: str, checkpoint: str) -> list[str] | None:
+    """The checkpoint skeleton's joint names (``keydance info CK --json``), for the bone map's
+    check; None from a keydance too old to say."""
+    try:
+        done = subprocess.run([executable, "info", checkpoint, "--json"], check=False, capture_output=True,
+                              text=True)
+    except OSError as e:
+        raise FillError(f"could not run {executable}: {e}") from e
+    if done.returncode != 0:
+        lines = [ln for ln in done.stderr.strip().splitlines() if ln.strip()]
+        raise FillError(lines[-1] if lines else f"keydance info exited with status {done.returncode}")
+    try:
+        names = json.loads(done.stdout).get("joint_names")
+    except (ValueError, AttributeError):
+        return None
+    return [str(n) for n in names] if isinstance(names, list) else None
 
 
 def rename_bvh_joints(path: str, names: dict[str, str]) -> None:
@@ -340,7 +341,8 @@ def fill(context, obj, req: Request, progress=None) -> list[str]:
     req.executable = find_executable(req.executable)
     if not req.checkpoint or not os.path.isfile(bpy.path.abspath(req.checkpoint)):
         raise FillError(f"checkpoint not found: {bpy.path.abspath(req.checkpoint) or '(empty)'}")
-    renamed = load_bone_map(req.bone_map, obj)
+    joints = checkpoint_joints(req.executable, bpy.path.abspath(req.checkpoint)) if req.bone_map else None
+    renamed = load_bone_map(req.bone_map, obj, joints)
     step = progress or (lambda _v: None)
     saved = (scene.frame_current, scene.frame_start, scene.frame_end, context.view_layer.objects.active,
              [o for o in context.view_layer.objects if o.select_get()])

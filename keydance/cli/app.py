@@ -17,8 +17,18 @@ from keydance.cli.errors import guarded
 GROUPS = (data, train, synth, evaluate)
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with the CLI's error contract: a bad argument is one stderr line and exit status
+    2, without the usage text (which ``--help`` shows). Subcommands' parsers are of this class too."""
+
+    def error(self, message: str):
+        where = self.prog.removeprefix("keydance").strip()
+        hint = f"keydance {where} --help" if where else "keydance --help"
+        self.exit(2, f"keydance: error: {where + ': ' if where else ''}{message} (see {hint})\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="keydance", description="Dance in-betweening from keyframes "
+    p = Parser(prog="keydance", description="Dance in-betweening from keyframes "
                                 "(Pan et al., Pacific Graphics 2021).")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = p.add_subparsers(dest="command", required=True)
@@ -29,7 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as done:  # --help (0) or a bad argument (2, its line printed): a code, not an exception
+        return done.code if isinstance(done.code, int) else 2
     logging.basicConfig(level=logging.INFO if not args.debug else logging.DEBUG,
                         format="%(levelname)s %(message)s")
     code, result = guarded(lambda: args.func(args), args.debug)

@@ -13,11 +13,13 @@ from keydance.errors import KeydanceError
 
 def _convert(args) -> None:
     from keydance.io import load_motion, save_motion
+    from keydance.outputs import check_outputs
 
+    check_outputs([args.output], [args.input], force=args.force)  # before the rig fit prints a line
     motion = load_motion(args.input, skeleton=args.skeleton, drop_joints=args.drop_joints)
     if Path(args.output).suffix.lower() == ".bvh" and not motion.has_rotations and motion.skeleton is not None:
         motion = _points_to_rig(motion, rigid=args.rigid_bones)
-    save_motion(motion, args.output, inputs=[args.input])
+    save_motion(motion, args.output, inputs=[args.input], force=args.force)
 
 
 def _points_to_rig(motion, rigid: bool = False):
@@ -170,6 +172,7 @@ def register(sub) -> None:
     c.add_argument("-o", "--output", required=True)
     c.add_argument("--skeleton")
     c.add_argument("--drop-joints", metavar="REGEX", help="remove joints whose names match")
+    c.add_argument("--force", action="store_true", help="replace an existing file keydance did not write")
     c.add_argument("--rigid-bones", action="store_true",
                    help="a points skeleton's .bvh on fixed bones, without per-joint position channels")
     c.set_defaults(func=_convert)

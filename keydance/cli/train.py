@@ -71,7 +71,8 @@ def _average(args) -> None:
 def _slim(args) -> None:
     from keydance.checkpoint import slim_checkpoint
 
-    ck = slim_checkpoint(args.checkpoint, args.output, args.example, args.example_start, force=args.force)
+    ck = slim_checkpoint(args.checkpoint, args.output, args.example, args.example_start, force=args.force,
+                         version=args.version)
     print(f"{args.output}: step {ck.get('step')} of {Path(args.checkpoint).name}, without the optimiser state "
           f"({Path(args.output).stat().st_size / 1e6:.1f} MB)")
 
@@ -130,5 +131,6 @@ def register(sub) -> None:
                    help="the demo's keyframes and controls from this clip of the checkpoint's split (a test clip "
                         "for an honest demo) instead of a training clip")
     s.add_argument("--example-start", type=int, default=0, metavar="K", help="the example's first frame in CLIP")
+    s.add_argument("--version", metavar="NAME", help="the model's name for its card, e.g. 'melody 2026.12'")
     s.set_defaults(func=_slim)
 

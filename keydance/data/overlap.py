@@ -12,7 +12,8 @@ A split without leaks (SPEC 6): clips are assigned to validation and test (seede
 frames, per style), then the motion every training clip shares with a validation or test clip is
 left out of training, with a margin on each side: its frames in shared stretches with the
 held-out clip, and its frames within the threshold of the held-out clip's shared stretches. Stretches repeated among training clips
-are kept once. Pieces shorter than ``min_piece`` frames are dropped. The excluded ranges are stored as
+are kept once. Pieces that a cut leaves shorter than ``min_piece`` frames are dropped (a short clip
+with nothing cut stays whole). The excluded ranges are stored as
 ``{clip: [[first, last + 1], ...]}``.
 """
 
@@ -241,6 +242,9 @@ def _ranges(mask: np.ndarray) -> list[list[int]]:
 
 
 def _drop_short(keep: np.ndarray, min_piece: int) -> np.ndarray:
+    """Pieces a cut left shorter than ``min_piece`` dropped; a whole clip (nothing cut) is kept."""
+    if keep.all():
+        return keep
     keep = keep.copy()
     for i, j in runs(keep):
         if j - i < min_piece:

@@ -3,13 +3,12 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import numpy as np
 
-from keydance.errors import KeydanceError, read_input
+from keydance.errors import KeydanceError, read_json_object
 from keydance.motion import Motion
 from keydance.skeleton import Skeleton, get_skeleton
 
@@ -27,17 +26,7 @@ def resolve(path: str | os.PathLike) -> Path:
 def load(path: str | os.PathLike, skeleton: Skeleton | None = None) -> Motion:
     path = resolve(path)
     skeleton = skeleton or get_skeleton("melody")
-    raw = read_input(path)
-    try:
-        data = json.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError:
-        raise KeydanceError("not UTF-8 text, expected melody JSON", path) from None
-    except json.JSONDecodeError as err:
-        raise KeydanceError(f"not valid JSON ({err.msg})", path, err.lineno) from None
-    except RecursionError:
-        raise KeydanceError("not usable JSON (nested too deeply)", path) from None
-    if not isinstance(data, dict):
-        raise KeydanceError("expected a JSON object with 'length', 'center' and 'skeletons'", path)
+    data = read_json_object(path, "melody JSON", "'length', 'center' and 'skeletons'")
     for key in ("center", "skeletons"):
         if key not in data:
             raise KeydanceError(f"missing key {key!r}", path)

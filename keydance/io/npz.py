@@ -54,6 +54,20 @@ def load(path: str | os.PathLike) -> Motion:
         raise KeydanceError(f"not a readable .npz file ({msg})", path) from None
 
 
+def _is_tree(parents: np.ndarray) -> bool:
+    """One root (-1), every other parent a joint, and no cycle."""
+    J = len(parents)
+    if not ((parents >= -1) & (parents < J) & (parents != np.arange(J))).all() or (parents == -1).sum() != 1:
+        return False
+    for j in range(J):
+        seen, k = 0, j
+        while k != -1 and seen <= J:
+            k, seen = int(parents[k]), seen + 1
+        if k != -1:
+            return False
+    return True
+
+
 def _read(data, path: Path) -> Motion:
     for key in ("positions", "joints", "parents", "fps"):
         if key not in data:
@@ -70,11 +84,14 @@ def _read(data, path: Path) -> Motion:
         raise KeydanceError("has no frames", path)
     if not np.isfinite(positions).all() or not (np.isfinite(fps) and fps > 0):
         raise KeydanceError("positions must be finite and fps positive and finite", path)
+    if "rotations" not in data:
+        # positions only (a points skeleton's, as melody's): a joint's parent may come after it
+        if J == 0 or not _is_tree(parents):
+            raise KeydanceError("'parents' must make one tree of the joints (-1 for the root)", path)
+        return Motion.from_positions(positions, joints, parents, fps, source=str(path))
     if J == 0 or not ((parents >= -1) & (parents < np.arange(J))).all():
         raise KeydanceError("'parents' must name each joint's parent before the joint (-1 for the root)",
                             path)
-    if "rotations" not in data:
-        return Motion.from_positions(positions, joints, parents, fps, source=str(path))
     T = len(positions)
     rotations = np.asarray(data["rotations"], np.float64)
     translations = np.asarray(data["translations"], np.float64)

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from keydance.data.augment import check_control_augmentation
 from keydance.errors import KeydanceError
+from keydance.settings import SEED, Range
 from keydance.skeleton import PART_GROUPS
 
 ABLATIONS = ("one_lstm", "condition_fc", "one_decoder", "no_vfac", "no_key_loss")
@@ -222,6 +223,57 @@ def _apply(obj, updates: dict, where: str) -> None:
 
 _KINDS = {bool: "true or false", int: "a whole number", float: "a number", str: "a string"}
 
+_SIZE = Range(1, 16384, integer=True)  # a layer's width
+_LENGTH = Range(1, 400, integer=True)  # a transition length, frames (synthesis takes 5..400)
+_STEPS = Range(0, 10**9, integer=True)  # a step count (0 = off / unbounded, as the field says)
+_EVERY = Range(1, 10**9, integer=True)
+_WEIGHT = Range(0, 1e6)  # a loss weight
+_UNIT = Range(0, 1e4)  # a loss unit, cm (0 = the field's default)
+_SHARE = Range(0, 1)
+
+#: The range of every numeric config field, by its dotted name (a list's items each, by its
+#: name): a config file, or a run's saved config, holding a value outside it (or a NaN or
+#: infinite one) is refused in one line naming the field and the range. The RMI baseline's
+#: fields (keydance.baselines.rmi) are here too. A numeric field not listed must be finite.
+CONFIG_RANGES: dict[str, Range] = {
+    "model.enc_hidden": _SIZE, "model.dec_hidden": _SIZE, "model.tf_heads": Range(1, 256, integer=True),
+    "model.tf_head_dim": Range(1, 4096, integer=True), "model.tf_ff": Range(1, 65536, integer=True),
+    "model.tf_layers": Range(1, 64, integer=True), "model.ctrl_out": _SIZE,
+    "model.window": Range(1, 101, integer=True), "model.lstm_hidden": _SIZE,
+    "model.tta_max": Range(1, 10000, integer=True), "model.tta_basis": Range(0, 1e9, lo_open=True),
+    "model.noise_sigma": Range(0, 100), "model.noise_t_zero": Range(0, 10000, integer=True),
+    "model.noise_t_max": Range(0, 10000, integer=True),
+    "loss.w_rec": _WEIGHT, "loss.w_con": _WEIGHT, "loss.w_root": _WEIGHT, "loss.w_key": _WEIGHT,
+    "loss.w_vfac": _WEIGHT, "loss.w_pos": _WEIGHT, "loss.w_contacts": _WEIGHT,
+    "loss.key_frames": Range(0, 400, integer=True), "loss.length_unit_cm": Range(0, 1e4, lo_open=True),
+    "loss.vfac_unit": _UNIT, "loss.key_unit": _UNIT,
+    "optim.betas": Range(0, 1, hi_open=True),
+    "train.lr": Range(0, 10, lo_open=True), "train.batch_size": Range(1, 65536, integer=True),
+    "train.min_len_start": _LENGTH, "train.max_len_start": _LENGTH,
+    "train.max_len_growth": Range(0, 400, integer=True), "train.min_len_growth": Range(0, 400, integer=True),
+    "train.min_len_every": _EVERY, "train.max_len_stop": _LENGTH, "train.batches_per_epoch": _STEPS,
+    "train.steps": _STEPS, "train.warmup_steps": _STEPS, "train.lr_final": _SHARE, "train.decay_start": _STEPS,
+    "train.window_stride": Range(1, 10000, integer=True), "train.ss_decay": _SHARE, "train.ss_min": _SHARE,
+    "train.tempo": Range(0, 10, lo_open=True), "train.vfac_aug": _SHARE,
+    "train.vfac_aug_scale": Range(0, 100, lo_open=True), "train.vfac_aug_arrival": Range(0, 1e4),
+    "train.vfac_aug_weight": Range(0, 1e4, lo_open=True), "train.fast_share": _SHARE,
+    "train.fast_top": Range(0, 1, lo_open=True), "train.val_lengths": _LENGTH,
+    "train.val_stride": Range(1, 10**6, integer=True), "train.val_max_windows": Range(1, 10**7, integer=True),
+    "train.val_every": _STEPS, "train.log_every": _EVERY, "train.checkpoint_every": _EVERY,
+    "train.grad_clip": Range(0, 1e6), "train.seed": SEED,
+}
+
+
+def _check_range(value, name: str):
+    """``value`` of config field ``name`` (an item of a list: ``name[i]``) against CONFIG_RANGES."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return value
+    key = name.split("[", 1)[0]
+    rng = CONFIG_RANGES.get(key, Range())
+    if not rng.contains(value):
+        raise KeydanceError(f"config {rng.message(name, value)}")
+    return value
+
 
 def _typed(value, hint, name: str):
     """``value`` as a field of type ``hint`` (bool, int, float, str, optionals and tuples of them)."""
@@ -244,7 +296,7 @@ def _typed(value, hint, name: str):
           str: isinstance(value, str)}[hint]
     if not ok:
         raise KeydanceError(f"config {name} must be {_KINDS[hint]}, not {value!r}")
-    return float(value) if hint is float else value
+    return _check_range(float(value) if hint is float else value, name)
 
 
 def read_overrides(config_file: str) -> dict:
@@ -293,6 +345,9 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
     if not 0.0 <= tc.fast_share <= 1.0 or not 0.0 < tc.fast_top <= 1.0:
         raise KeydanceError(f"train.fast_share must be in 0..1 and train.fast_top in (0, 1], not {tc.fast_share} "
                             f"and {tc.fast_top}", config_file)
+    if tc.min_len_start > tc.max_len_start:
+        raise KeydanceError(f"train.min_len_start ({tc.min_len_start}) must be at most train.max_len_start "
+                            f"({tc.max_len_start})", config_file)
     if tc.fast_parts not in PART_GROUPS:
         raise KeydanceError(f"train.fast_parts must be one of {', '.join(PART_GROUPS)}, not {tc.fast_parts!r}",
                             config_file)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from keydance.errors import KeydanceError, atomic_write, check_output_path
+from keydance.errors import KeydanceError, atomic_write, check_output_path, finish_write, temporary_beside
 from keydance.render.style import BACKGROUND, GEN_COLOUR, KEY_COLOUR, TARGET_COLOUR
 from keydance.render.style import bones as _bones
 from keydance.render.style import pyplot as _pyplot
@@ -101,7 +101,8 @@ def write_gif(path: str | os.PathLike, positions: np.ndarray, parents: Sequence[
     ms = max(20, int(round(1000.0 * stride / fps / 10)) * 10)
     pal = [im.convert("P", palette=Image.Palette.ADAPTIVE, colors=64) for im in images]
     buf = io.BytesIO()
-    pal[0].save(buf, format="GIF", save_all=True, append_images=pal[1:], duration=ms, loop=0, disposal=2)
+    pal[0].save(buf, format="GIF", save_all=True, append_images=pal[1:], duration=ms, loop=0, disposal=2,
+                comment=b"keydance")  # the mark keydance.outputs knows its own GIFs by
     with atomic_write(path) as fh:
         fh.write(buf.getvalue())
     return path
@@ -123,41 +124,40 @@ def write_mp4(path: str | os.PathLike, positions: np.ndarray, parents: Sequence[
     """An H.264 MP4 of the stick figure, every frame at the motion's rate. Needs imageio-ffmpeg
     (a pip package with its own ffmpeg) or an ``ffmpeg`` program on PATH."""
     import subprocess
-    import tempfile
 
     path = check_output_path(path, [])
     how = mp4_writer_available()
     if how is None:
         raise KeydanceError("MP4 needs the imageio-ffmpeg package (pip install imageio-ffmpeg) or an ffmpeg "
                             "program on PATH; write a GIF (--gif) instead", path)
-    if not path.parent.exists():
-        raise KeydanceError("output folder does not exist", path.parent)
     size = int(size) // 16 * 16
     frames = animation_frames(positions, parents, key_frames, target_trajectory, root_index, size, 1, title)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".mp4", dir=path.parent)
+    fd, tmp = temporary_beside(path, suffix=".mp4")
     os.close(fd)
+    mark = ["-metadata", "comment=keydance"]  # the mark keydance.outputs knows its own MP4s by
     try:
         if how == "imageio-ffmpeg":
             import imageio_ffmpeg
 
             writer = imageio_ffmpeg.write_frames(tmp, (size, size), fps=float(fps), codec="libx264",
                                                  pix_fmt_out="yuv420p", quality=7, macro_block_size=16,
-                                                 ffmpeg_log_level="error")
+                                                 ffmpeg_log_level="error", output_params=mark)
             writer.send(None)
             for f in frames:
                 writer.send(np.ascontiguousarray(f))
             writer.close()
         else:
             cmd = ["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s",
-                   f"{size}x{size}", "-r", f"{fps}", "-i", "-", "-c:v", "libx264", "-pix_fmt", "yuv420p", tmp]
+                   f"{size}x{size}", "-r", f"{fps}", "-i", "-", "-c:v", "libx264", "-pix_fmt", "yuv420p", *mark, tmp]
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE)
             for f in frames:
                 proc.stdin.write(np.ascontiguousarray(f).tobytes())
             proc.stdin.close()
             if proc.wait() != 0:
                 raise KeydanceError("ffmpeg failed to write the MP4", path)
-        os.replace(tmp, path)
-    finally:
+    except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        raise
+    finish_write(tmp, path)  # now, or with the command's other outputs (keydance.errors.staged_writes)
     return path

@@ -77,7 +77,8 @@ def _save_fig(fig, path: Path) -> None:
     buf = io.BytesIO()
     fmt = path.suffix.lower().lstrip(".") or "png"
     try:
-        fig.savefig(buf, format=fmt)
+        # the mark keydance.outputs knows its own plots by
+        fig.savefig(buf, format=fmt, **({"metadata": {"Software": "keydance"}} if fmt == "png" else {}))
     except ValueError as err:
         plt.close(fig)
         raise KeydanceError(f"cannot write a plot in this format ({err})", path) from None

@@ -42,11 +42,30 @@ from pathlib import Path
 import numpy as np
 
 from keydance.errors import KeydanceError
+from keydance.settings import Range
 from keydance.skeleton import NUM_PARTS, PART_NAMES
 from keydance.synthesis import paths
 
 MIN_LENGTH = 5
 MAX_LENGTH = 400
+
+# The controls' ranges. Far wider than anything the models were trained on (a factor's 99th
+# percentile is a few cm/frame, the training data spans a few metres), yet small enough that the
+# network's float32 arithmetic stays finite: a control beyond them is refused in one line naming it.
+#: frames between consecutive keyframes
+LENGTH = Range(MIN_LENGTH, MAX_LENGTH, integer=True)
+#: --velocity-scale, and each --part-scale multiplier
+VELOCITY_SCALE = Range(0, 100)
+PART_SCALE = Range(0, 100)
+#: a velocity factor, cm/frame (--part-factors, a velocity curve); the product of the factors and
+#: the scales is clamped to this, with a warning
+FACTOR = Range(0, 1000)
+#: a trajectory coordinate, cm (a trajectory CSV, the resulting root path): 1 km either way
+COORD = Range(-1e5, 1e5)
+#: an arc's radius, cm (either sign; not 0)
+ARC_RADIUS = Range(-1e5, 1e5)
+#: a jump's height or a squat's depth, cm
+PROFILE = Range(0, 1e4, lo_open=True)
 #: Keyframe roots and a user trajectory further apart than this (cm) are a contradiction.
 KEY_ROOT_TOLERANCE = 5.0
 
@@ -90,8 +109,9 @@ def segment_alpha(key_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 # ----------------------------------------------------------------------------- parsing
 
-def parse_part_values(text: str, what: str = "--part-scale") -> dict[str, float]:
-    """``"right_arm=1.5,left_leg=1.5"`` -> {part: value}; unknown parts and bad numbers are errors."""
+def parse_part_values(text: str, what: str = "--part-scale", limits: Range | None = None) -> dict[str, float]:
+    """``"right_arm=1.5,left_leg=1.5"`` -> {part: value}; unknown parts, bad numbers and values
+    outside ``limits`` (default: any non-negative number) are errors."""
     out: dict[str, float] = {}
     for item in filter(None, (s.strip() for s in str(text).split(","))):
         if "=" not in item:
@@ -101,16 +121,18 @@ def parse_part_values(text: str, what: str = "--part-scale") -> dict[str, float]
             out[name] = float(value)
         except ValueError:
             raise KeydanceError(f"{what}: {value!r} for {name!r} is not a number") from None
-    return check_parts(out, what)
+    return check_parts(out, what, limits)
 
 
-def check_parts(values: Mapping[str, float] | None, what: str = "part scale") -> dict[str, float]:
+def check_parts(values: Mapping[str, float] | None, what: str = "part scale",
+                limits: Range | None = None) -> dict[str, float]:
+    """{part: value} with known parts and values in ``limits`` (default: non-negative numbers)."""
     values = dict(values or {})
+    limits = limits or Range(0)
     for name, v in values.items():
         if name not in PART_NAMES:
             raise KeydanceError(f"{what}: unknown body part {name!r}; parts are {', '.join(PART_NAMES)}")
-        if not np.isfinite(v) or v < 0:
-            raise KeydanceError(f"{what}: {name} must be a non-negative number, got {v}")
+        limits.check(f"{what} {name}", v)
     return values
 
 
@@ -139,14 +161,19 @@ def _read_rows(path: Path, what: str) -> tuple[list[str] | None, list[tuple[int,
     return header, rows
 
 
-def _on_frames(path: Path, rows, columns: int, T: int, first: int, what: str) -> np.ndarray:
-    """Rows of (frame, c1..cn) -> (T, n) linearly interpolated; must cover frames first..T-1."""
+def _on_frames(path: Path, rows, columns: int, T: int, first: int, what: str,
+               limits: Range | None = None) -> np.ndarray:
+    """Rows of (frame, c1..cn) -> (T, n) linearly interpolated; must cover frames first..T-1; each
+    value in ``limits`` where given."""
     for lineno, r in rows:
         if len(r) != columns + 1:
             raise KeydanceError(f"expected {columns + 1} columns (frame and {columns} values), got {len(r)}",
                                 path, lineno)
         if not np.isfinite(r).all():
             raise KeydanceError("values must be finite", path, lineno)
+        if limits is not None:
+            for v in r[1:]:
+                limits.check(f"{what} value", v, path, lineno)
     arr = np.array([r for _, r in rows])
     order = np.argsort(arr[:, 0], kind="stable")
     arr = arr[order]
@@ -165,7 +192,7 @@ def read_trajectory_csv(path: str | os.PathLike, T: int) -> np.ndarray:
     """``frame,x,y,z`` rows (cm, world, frame 0 = first keyframe) -> (T, 3)."""
     path = Path(path)
     _, rows = _read_rows(path, "trajectory")
-    return _on_frames(path, rows, 3, T, 0, "the trajectory file")
+    return _on_frames(path, rows, 3, T, 0, "the trajectory file", COORD)
 
 
 def read_velocity_curve(path: str | os.PathLike, T: int, default: np.ndarray) -> np.ndarray:
@@ -177,7 +204,7 @@ def read_velocity_curve(path: str | os.PathLike, T: int, default: np.ndarray) ->
     path = Path(path)
     header, rows = _read_rows(path, "velocity curve")
     if header is None:
-        values = _on_frames(path, rows, NUM_PARTS, T, 1, "the velocity curve")
+        values = _on_frames(path, rows, NUM_PARTS, T, 1, "the velocity curve", FACTOR)
         parts = list(PART_NAMES)
     else:
         if header[0] != "frame":
@@ -189,7 +216,7 @@ def read_velocity_curve(path: str | os.PathLike, T: int, default: np.ndarray) ->
                                     path, 1)
         if len(set(parts)) != len(parts) or not parts:
             raise KeydanceError("header must name each part at most once, and at least one", path, 1)
-        values = _on_frames(path, rows, len(parts), T, 1, "the velocity curve")
+        values = _on_frames(path, rows, len(parts), T, 1, "the velocity curve", FACTOR)
     if (values < 0).any():
         raise KeydanceError("velocity factors are speeds and cannot be negative", path)
     out = np.array(default, dtype=float, copy=True)
@@ -227,11 +254,13 @@ def parse_trajectory_spec(spec: str) -> tuple[str | None, list[tuple[str, float,
             if amount <= 0:
                 raise KeydanceError(f"trajectory {p!r}: the {'height' if name == 'jump' else 'depth'} "
                                     f"must be positive (cm)")
+            PROFILE.check(f"trajectory {p!r}: the {'height' if name == 'jump' else 'depth'} (cm)", amount)
             frames = None
             if len(bits) == 2:
-                frames = int(_parse_number(bits[1], p))
+                frames = _parse_number(bits[1], p)
                 if frames < 2:
                     raise KeydanceError(f"trajectory {p!r}: the profile needs at least 2 frames")
+                frames = int(min(frames, MAX_LENGTH))  # a profile spans one segment at most
             mods.append((name, amount, frames))
             continue
         if k != 0:
@@ -243,7 +272,7 @@ def parse_trajectory_spec(spec: str) -> tuple[str | None, list[tuple[str, float,
         elif name == "arc":
             if not rest:
                 raise KeydanceError("trajectory arc needs a radius in cm, e.g. arc:150 (negative turns right)")
-            base = f"arc:{_parse_number(rest, p)}"
+            base = f"arc:{ARC_RADIUS.check(f'trajectory {p!r}: the radius (cm)', _parse_number(rest, p))}"
         elif p.lower().endswith(".csv"):
             base = p
         else:
@@ -284,6 +313,10 @@ def make_trajectory(spec: str | None, key_roots: np.ndarray, key_frames: np.ndar
                  f"at frame {key_frames[i]}; the keyframe wins there, so the path jumps (the file is in world cm)")
     for kind, amount, frames in mods:
         path[:, 1] += paths.height_profile(kind, amount, frames, key_frames)
+    if not (np.isfinite(path).all() and COORD.contains(np.abs(path).max())):
+        far = float(np.abs(path).max()) if np.isfinite(path).all() else float("inf")
+        raise KeydanceError(f"trajectory {spec or base!r} reaches {far:.3g} cm from the origin; the root path must "
+                            f"stay within {COORD.hi:g} cm")
     resolved = "+".join([base] + [f"{k}:{a:g}" + (f":{f}" if f else "") for k, a, f in mods])
     return path, resolved
 
@@ -292,13 +325,19 @@ def make_trajectory(spec: str | None, key_roots: np.ndarray, key_frames: np.ndar
 
 def scale_factors(base: np.ndarray, velocity_scale: float = 1.0,
                   part_scale: Mapping[str, float] | None = None) -> np.ndarray:
-    """(T, 5) factors times a global and per-part multipliers."""
-    if not np.isfinite(velocity_scale) or velocity_scale < 0:
-        raise KeydanceError(f"velocity scale must be a non-negative number, got {velocity_scale}")
+    """(T, 5) factors times a global and per-part multipliers (``VELOCITY_SCALE``,
+    ``PART_SCALE``); a product above ``FACTOR``'s top is clamped to it, with a ControlWarning
+    naming the part."""
+    VELOCITY_SCALE.check("velocity scale", velocity_scale)
     scale = np.full(NUM_PARTS, float(velocity_scale))
-    for name, s in check_parts(part_scale, "part scale").items():
+    for name, s in check_parts(part_scale, "part scale", PART_SCALE).items():
         scale[PART_NAMES.index(name)] *= s
-    return base * scale
+    out = base * scale
+    top = out.max(axis=0) if len(out) else np.zeros(NUM_PARTS)
+    for i in np.nonzero(top > FACTOR.hi)[0]:
+        warn(f"velocity factor of {PART_NAMES[i]} clamped to {FACTOR.hi:g} cm/frame (the factors times the "
+             f"velocity and part scales reach {top[i]:.3g})")
+    return np.minimum(out, FACTOR.hi)
 
 
 #: Speeds and factors are checked as means over this many frames (the controllers' window), so

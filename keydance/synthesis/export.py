@@ -76,6 +76,9 @@ def save_candidate(result, cand, path: str | os.PathLike, inputs: Sequence = (),
 
     path = check_output(path, result.skeleton, inputs)
     suffix = path.suffix.lower()
+    if not all(np.isfinite(a).all() for a in (cand.positions, cand.motion.positions, cand.trajectory,
+                                               cand.target_factors, cand.generated_factors)):
+        raise KeydanceError("refusing to write a dance with NaN or infinite values", path)
     extras = {"key_frames": result.key_frames.astype(np.int64), "trajectory": cand.trajectory,
               "target_factors": cand.target_factors, "generated_factors": cand.generated_factors,
               "part_names": np.array(PART_NAMES)}

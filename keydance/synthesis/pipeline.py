@@ -183,13 +183,27 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
         plans.append(controls.perturb(path, factors, key_frames, key_facing, rng, lateral_cm, factor_fraction))
 
     raw = _generate(net, skel, keys, key_frames, plans, device, follow)
+    _require_finite(raw, "the network's output")
     rig, reference = rig_from_keyframes(keys, skel, key_frames, fps)
     candidates = [_post_process(raw_c, traj, fac, key_frames, skel, rig, reference, foot_lock, fps)
                   for raw_c, (traj, fac) in zip(raw, plans)]
+    _require_finite([c.positions for c in candidates] + [c.motion.positions for c in candidates], "the dance")
     key_err = _keyframe_error(candidates, keys, key_frames, messages)
     return Synthesis(candidates=candidates, key_frames=key_frames, keyframes=keys, lengths=lengths, skeleton=skel,
                      fps=float(fps), trajectory_spec=spec, warnings=messages, keyframe_error=key_err,
                      variant_spread=_variant_spread(candidates))
+
+
+def _skating(v: float) -> str:
+    """A foot-skating figure (NaN where no foot is ever planted) for the summary."""
+    return f"{v:.3f} cm/frame" if np.isfinite(v) else "none (no foot is planted)"
+
+
+def _require_finite(arrays, what: str) -> None:
+    """A dance with a NaN or infinite value is never returned (nor written): KeydanceError."""
+    if not all(np.isfinite(a).all() for a in arrays):
+        raise KeydanceError(f"{what} is not finite (NaN or infinite positions): the controls are beyond what the "
+                            "model can follow; nothing was written")
 
 
 def _target_factors(clip_factors: np.ndarray | None, stats: Mapping, T: int,
@@ -202,7 +216,7 @@ def _target_factors(clip_factors: np.ndarray | None, stats: Mapping, T: int,
     else:
         median = np.asarray(stats.get("velocity_factor_median", np.ones(NUM_PARTS)), float)
         base = np.broadcast_to(median, (T, NUM_PARTS)).copy()
-    for name, v in controls.check_parts(part_factors, "part factors").items():
+    for name, v in controls.check_parts(part_factors, "part factors", controls.FACTOR).items():
         base[:, PART_NAMES.index(name)] = v
     if velocity_curve is not None:
         base = controls.read_velocity_curve(velocity_curve, T, base)
@@ -295,10 +309,10 @@ def summary_lines(result: Synthesis) -> list[str]:
                  + f" cm; typical step {typical:.1f} cm")
     if c0.foot_skating_after is not None:
         lines.append("foot skating (mean horizontal speed of contact-labelled feet): "
-                     + "; ".join(f"{c.foot_skating_before:.3f} -> {c.foot_skating_after:.3f} cm/frame"
+                     + "; ".join(f"{_skating(c.foot_skating_before)} -> {_skating(c.foot_skating_after)}"
                                  for c in result.candidates))
     else:
-        lines.append(f"foot skating: {c0.foot_skating_before:.3f} cm/frame")
+        lines.append(f"foot skating: {_skating(c0.foot_skating_before)}")
     if c0.ik_error is not None:
         lines.append(f"inverse kinematics onto the keyframes' skeleton moved joints by {c0.ik_error:.2f} cm on "
                      f"average; keyframes within {result.keyframe_error:.3f} cm")

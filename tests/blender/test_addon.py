@@ -248,6 +248,27 @@ def test_bad_bone_maps(addon, tmp_path):
     _cancelled_unchanged("bone map .*missing.toml")
 
 
+def test_bone_map_encodings_layouts_and_joint_names(addon, tmp_path):
+    """Issue 42: a map that is not UTF-8 is one status-bar line (not a UnicodeDecodeError out of
+    the operator); top-level pairs beside a [bones] table are refused, not dropped; a joint the
+    checkpoint's skeleton lacks (a typo) and a joint name that would break a BVH line are refused;
+    a UTF-8 file with a byte-order mark reads as any other."""
+    obj = _import_clip()
+    s = _settings()
+    cases = {"latin1.toml": ('Hips = "H\u00e9ps"\n'.encode("latin-1"), "not UTF-8"),
+             "mixed.toml": (b'Spine = "Spine"\n[bones]\nHips = "Hips"\n', "top level .* and under \\[bones\\]"),
+             "typo.toml": (b'Hisp = "Hips"\n', "no joint named 'Hisp' \\(did you mean Hips\\?\\)"),
+             "newline.toml": (b'"Hips\\nJOINT x" = "Hips"\n', "cannot be written into a BVH file"),
+             "brace.toml": (b'"Hi{ps" = "Hips"\n', "cannot be written into a BVH file")}
+    for name, (data, message) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        s.bone_map = str(tmp_path / name)
+        _cancelled_unchanged(message)
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf# keydance joint = armature bone\n[bones]\nHips = \"Hips\"\n")
+    assert _fill_module().load_bone_map(str(bom), obj) == {"Hips": "Hips"}
+
+
 def test_jump_and_part_scales_reach_keydance(addon, tmp_path):
     """The panel's jump trajectory and part scales are keydance's --trajectory and --part-scale."""
     obj = _import_clip()
