@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import CYPRUS_23, MELODY, REPO, needs_data
+from conftest import CYPRUS_23, MELODY, REPO, needs_data, run_cli
 
 from keydance.errors import KeydanceError
 
@@ -606,3 +606,11 @@ def test_extreme_values_in_every_numeric_flag(small_data, tmp_path_factory, comm
     check()
     # train never gets as far as a step (no data); the others must have run with some values too
     assert 2 in seen and (0 in seen or command == "train"), seen
+
+
+@needs_data
+def test_rigid_bones_on_a_bvh_input_is_refused(tmp_path):
+    src = CYPRUS_23 / "Andria_Afraid_v1.bvh"
+    r = run_cli("convert", src, "-o", tmp_path / "out.bvh", "--rigid-bones")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--rigid-bones" in r.stderr
+    assert not (tmp_path / "out.bvh").exists()

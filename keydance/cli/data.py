@@ -17,7 +17,11 @@ def _convert(args) -> None:
 
     check_outputs([args.output], [args.input], force=args.force)  # before the rig fit prints a line
     motion = load_motion(args.input, skeleton=args.skeleton, drop_joints=args.drop_joints)
-    if Path(args.output).suffix.lower() == ".bvh" and not motion.has_rotations and motion.skeleton is not None:
+    to_rig = Path(args.output).suffix.lower() == ".bvh" and not motion.has_rotations and motion.skeleton is not None
+    if args.rigid_bones and not to_rig:
+        raise KeydanceError("--rigid-bones applies only to a points skeleton's clip written as .bvh (this input "
+                            "has rotations of its own, or the output is not .bvh)", args.input)
+    if to_rig:
         motion = _points_to_rig(motion, rigid=args.rigid_bones)
     save_motion(motion, args.output, inputs=[args.input], force=args.force)
 
