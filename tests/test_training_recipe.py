@@ -64,10 +64,12 @@ def test_training_never_sees_the_test_clips(cache5, tmp_path, monkeypatch):
     cfg = build_config("cpu")
     apply_overrides(cfg, TINY)
     train_mod.train(cfg, [str(cache5)], str(tmp_path / "run"), max_steps=2, progress=False)
-    assert sorted(seen["train"]) == sorted(n for n, s in split.items() if s == "train")
+    # training reads each training clip as its pieces (the stretches the split did not leave out)
+    assert sorted(set(seen["train"])) == sorted(n for n, s in split.items() if s == "train")
     assert seen["val"] == [n for n, s in split.items() if s == "val"]
     ck = load_checkpoint(tmp_path / "run" / "checkpoint-best.pt")
-    assert ck["split"] == split  # stored in every checkpoint
+    assert ck["split"] == split  # stored in every checkpoint, with the stretches training left out
+    assert ck["excluded"] == {c["name"]: c["excluded"] for c in index["clips"] if c.get("excluded")}
     vals = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert any("validation" in v and v["wall_s"] >= 0 for v in vals)
 
@@ -237,7 +239,7 @@ def test_resume_refuses_data_with_another_split(cache5, tmp_path, tiny_config_pa
     base = ("train", "--preset", "cpu", "--config", tiny_config_path, "--quiet", "--threads", "1")
     assert run_cli(*base, "--data", cache5, "--out", tmp_path / "run", "--max-steps", "1").returncode == 0
     other = tmp_path / "other-cache"
-    r = run_cli("prepare", *[MELODY / c for c in CLIPS], "-o", other, "--quiet", "--test-fraction", "0.4")
+    r = run_cli("prepare", *[MELODY / c for c in CLIPS], "-o", other, "--quiet", "--margin", "20")
     assert r.returncode == 0, r.stderr
     r = run_cli(*base, "--data", other, "--out", tmp_path / "run", "--resume", "--max-steps", "2")
     assert r.returncode == 2 and "split" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
@@ -297,7 +299,7 @@ def test_init_from_starts_a_fine_tune_from_the_weights(cache5, tmp_path, tiny_co
     moved = lambda x: sum(float((x["model"][k].float() - a["model"][k].float()).abs().sum()) for k in a["model"])  # noqa: E731
     assert moved(b) < moved(c)
     other = tmp_path / "other-cache"
-    assert run_cli("prepare", *[MELODY / c for c in CLIPS], "-o", other, "--quiet", "--test-fraction", "0.4").returncode == 0
+    assert run_cli("prepare", *[MELODY / c for c in CLIPS], "-o", other, "--quiet", "--margin", "20").returncode == 0
     r = run_cli(*base, "--data", other, "--out", tmp_path / "d", "--max-steps", "1", "--init-from", src)
     assert r.returncode == 2 and "split" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     wide = tmp_path / "wide.json"
@@ -447,13 +449,13 @@ def test_arrival_weight_needs_control_augmentation(tmp_path):
 
 @pytest.mark.parametrize("train, match", [
     ({"vfac_aug_limbs": True}, "vfac_aug_limbs .*needs train.vfac_aug"),
-    ({"vfac_aug": 1.5}, "vfac_aug must be in"),
+    ({"vfac_aug": 1.5}, r"vfac_aug must be a number in \[0, 1\]"),
     ({"vfac_aug": 0.25, "vfac_aug_scale": [1.6, 1.2]}, "vfac_aug_scale a range"),
-    ({"vfac_aug": 0.25, "vfac_aug_scale": [0.0, 1.2]}, "vfac_aug_scale a range"),
-    ({"vfac_aug": 0.25, "vfac_aug_arrival": -1.0}, "vfac_aug_arrival must be at least 0"),
+    ({"vfac_aug": 0.25, "vfac_aug_scale": [0.0, 1.2]}, r"vfac_aug_scale\[0\] must be a number in"),
+    ({"vfac_aug": 0.25, "vfac_aug_arrival": -1.0}, "vfac_aug_arrival must be a number in"),
     ({"vfac_teacher": "t.pt"}, "vfac_teacher qualifies .*needs train.vfac_aug"),
     ({"vfac_aug_weight": 4.0}, "vfac_aug_weight qualifies .*needs train.vfac_aug"),
-    ({"vfac_aug": 0.25, "vfac_aug_weight": -1.0}, "vfac_aug_weight must be above 0"),
+    ({"vfac_aug": 0.25, "vfac_aug_weight": -1.0}, "vfac_aug_weight must be a number in"),
 ])
 def test_bad_control_augmentation_is_refused_at_start_up(tmp_path, train, match):
     """Refused by build_config, naming the config file, not at the first training step."""
@@ -673,6 +675,6 @@ def test_fast_limb_training_runs_resumes_exactly_and_differs(cache5, tmp_path, t
 def test_bad_fast_limb_settings_are_refused_naming_the_file(tmp_path, train):
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"train": train}))
-    with pytest.raises(KeydanceError, match="fast_share|fast_parts") as err:
+    with pytest.raises(KeydanceError, match="fast_share|fast_parts|fast_top") as err:
         build_config("cpu", str(p))
     assert str(p) in str(err.value)
