@@ -25,7 +25,7 @@ def main() -> int:
     from keydance.data.cache import load_clips
     from keydance.data.windows import WindowSampler, to_torch
     from keydance.kinematics import interpolate_pose
-    from keydance.losses import compute_losses
+    from keydance.training.losses import compute_losses
     from keydance.model.config import RunConfig
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -19,10 +19,10 @@ import torch
 
 from keydance.data.cache import load_clips, prepare
 from keydance.data.windows import WindowSampler, to_torch, window_stats
-from keydance.losses import compute_losses
+from keydance.training.losses import compute_losses
 from keydance.model import KeydanceNet, preset
 from keydance.skeleton import Skeleton
-from keydance.train import Curriculum
+from keydance.training.curriculum import Curriculum
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -5,7 +5,6 @@ __version__ = "0.1.0"
 
 def synthesize(*args, **kwargs):
     """See :func:`keydance.synthesis.pipeline.synthesize` (imported lazily: it needs torch)."""
-    import keydance.baselines  # noqa: F401  (registers the RMI family: its checkpoints load too)
     from keydance.synthesis.pipeline import synthesize as _synthesize
 
     return _synthesize(*args, **kwargs)

@@ -96,9 +96,8 @@ def _check_contents(ck, path: Path) -> None:
 
 def build_model(ck: dict):
     """The network of a loaded checkpoint, weights loaded, in eval mode: (net, config, skeleton).
-    The model family is the registry's for the config's kind (``keydance.model.registry``); the
-    paper's network is always registered, a baseline once ``keydance.baselines`` is imported."""
-    from keydance import losses  # noqa: F401  (registers the "keydance" family)
+    The model family is the registry's for the config's kind (``keydance.model.registry``), which
+    imports that family's module only (no training code)."""
     from keydance.model.registry import build_from_checkpoint
 
     return build_from_checkpoint(ck)
@@ -158,8 +157,7 @@ def example_from(ck: dict, clip: str | os.PathLike, start: int = 0, frames: int 
     with the clip's name and the split the checkpoint put it in ("test" for an honest demo)."""
     import torch
 
-    from keydance.evaluate.protocol import clip_stem
-    from keydance.io import load_motion
+    from keydance.io import clip_stem, load_motion
     from keydance.skeleton import Skeleton
 
     skel = Skeleton.from_dict(ck["skeleton"])

@@ -46,7 +46,7 @@ def tiny_cyprus(tmp_path_factory):
     ck = base / "checkpoint-last.pt"
     if not ck.is_file():
         from keydance.model import build_config
-        from keydance.train import train
+        from keydance.training.loop import train
 
         base.mkdir(exist_ok=True)
         cfg_file = base / "cfg.json"

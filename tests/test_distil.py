@@ -1,4 +1,4 @@
-"""The teacher of the control-augmented windows (keydance.distil, train.vfac_teacher)."""
+"""The teacher of the control-augmented windows (keydance.training.distil, train.vfac_teacher)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from keydance.checkpoint import load_checkpoint, save_checkpoint
 from keydance.data.augment import scale_factor_controls
 from keydance.data.cache import load_clips, read_index
 from keydance.data.windows import WindowSampler
-from keydance.distil import TARGETS, FollowTeacher
+from keydance.training.distil import TARGETS, FollowTeacher
 from keydance.errors import KeydanceError
 from keydance.features import compute_features, positions_from_features
 from keydance.kinematics import velocity_factors

@@ -58,7 +58,7 @@ def train_in_process(cache: Path, run: Path, cfg_file: Path, steps: int, seed: i
                      resume: bool = False) -> dict:
     """The library's train() here, on one thread (as the subprocesses below)."""
     from keydance.model import build_config
-    from keydance.train import train
+    from keydance.training.loop import train
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

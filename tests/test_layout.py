@@ -93,23 +93,26 @@ def test_no_import_cycle():
 #: its own layer and the ones below, never one above (imports inside functions count too).
 LAYERS = [
     ["keydance.errors"],
-    ["keydance.rotations", "keydance.skeleton"],
+    ["keydance.rotations", "keydance.skeleton", "keydance.settings", "keydance.outputs"],
     ["keydance.motion", "keydance.kinematics"],
     ["keydance.features", "keydance.metrics"],
     ["keydance.io"],
     ["keydance.data"],
     ["keydance.model"],
-    ["keydance.losses"],
-    ["keydance.checkpoint", "keydance.curriculum", "keydance.runs", "keydance.validation"],
+    ["keydance.checkpoint"],  # inference loads checkpoints through it: no training code below here
     ["keydance.synthesis"],
-    ["keydance.distil", "keydance.train"],  # training's teacher runs inference and the following step
     ["keydance.baselines"],
     ["keydance.evaluate"],
+    ["keydance.training"],  # the CLI's train command imports it when it runs
     ["keydance.render"],
     ["keydance.demo"],
     ["keydance.cli"],
     ["keydance", "keydance.__main__"],
 ]
+
+#: Imports that point up the layers on purpose, each inside a function only (checked): the
+#: "keydance" model family's losses are training code, imported when training first calls them.
+LAZY_UP = {("keydance.model.family", "keydance.training.losses")}
 
 
 def _layer(module: str) -> int:
@@ -120,8 +123,18 @@ def _layer(module: str) -> int:
 
 
 def test_imports_point_down_the_pipeline():
-    up = [f"{m} -> {e}" for m, edges in import_graph().items() for e in edges if _layer(e) > _layer(m)]
+    up = [f"{m} -> {e}" for m, edges in import_graph().items() for e in edges
+          if _layer(e) > _layer(m) and (m, e) not in LAZY_UP]
     assert up == []
+
+
+def test_the_lazy_upward_imports_are_inside_functions():
+    for module, target in LAZY_UP:
+        assert target in import_graph()[module], (module, target)
+        tree = ast.parse((REPO / (module.replace(".", "/") + ".py")).read_text())
+        top = [n for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))]
+        named = [getattr(n, "module", None) or n.names[0].name for n in top]
+        assert not [n for n in named if n == target or target.startswith(n + ".")], (module, target)
 
 
 def test_nothing_imports_the_cli():

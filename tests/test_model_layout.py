@@ -1,5 +1,5 @@
 """The shared model pieces: named output layouts, statistics buffers, the scheduled-sampling
-blend, and the registry of model families (an RMI checkpoint needs ``keydance.baselines``)."""
+blend, and the registry of model families (each kind's module imported when it is first needed)."""
 
 from __future__ import annotations
 
@@ -90,11 +90,13 @@ def test_scheduled_sampling_takes_whole_frames_per_sequence():
 
 def test_registry_kinds():
     assert kind_of({}) == DEFAULT_KIND and kind_of({"kind": "rmi"}) == "rmi"
-    with pytest.raises(KeydanceError, match="not registered"):
+    with pytest.raises(KeydanceError, match="not known"):
         family_of({"kind": "no-such-model"})
 
 
-def test_an_rmi_checkpoint_needs_the_baselines_imported(tmp_path):
+def test_an_rmi_checkpoint_loads_through_the_registry_alone(tmp_path):
+    """The registry's table imports the RMI family when an RMI checkpoint is loaded: a fresh
+    process needs no ``import keydance.baselines`` first."""
     from keydance.baselines.rmi import RMIConfig, RMIModelConfig, RMINet
     from keydance.checkpoint import build_model, load_checkpoint, save_checkpoint
 
@@ -104,16 +106,28 @@ def test_an_rmi_checkpoint_needs_the_baselines_imported(tmp_path):
     path = tmp_path / "rmi.pt"
     save_checkpoint({"model": net.state_dict(), "config": cfg.to_dict(), "skeleton": sk.to_dict(),
                      "feature_version": FEATURE_VERSION}, path)
-    built, _, _ = build_model(load_checkpoint(path))  # registered here: this process imported it
+    built, _, _ = build_model(load_checkpoint(path))
     assert type(built).__name__ == "RMINet" and not built.training
-    code = ("import sys; from keydance.checkpoint import build_model, load_checkpoint; "
-            "from keydance.errors import KeydanceError\n"
-            "ck = load_checkpoint(sys.argv[1])\n"
-            "try:\n    build_model(ck)\nexcept KeydanceError as e:\n    print(e)\nelse:\n    sys.exit(1)\n"
-            "import keydance.baselines\nprint(type(build_model(ck)[0]).__name__)")
+    code = ("import sys; from keydance.checkpoint import build_model, load_checkpoint\n"
+            "assert 'keydance.baselines' not in sys.modules\n"
+            "print(type(build_model(load_checkpoint(sys.argv[1]))[0]).__name__)")
     r = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, cwd=REPO,
                        timeout=120, check=False)
     assert r.returncode == 0, r.stderr[-2000:]
-    first, second = r.stdout.strip().splitlines()
-    assert "'rmi' is not registered" in first and "keydance.baselines" in first
-    assert second == "RMINet"
+    assert r.stdout.strip() == "RMINet"
+
+
+def test_loading_the_shipped_model_imports_no_training_code():
+    """``import keydance.checkpoint``, then load checkpoints/melody.pt and build its network for
+    inference: no ``keydance.training`` module, and no losses module, is imported."""
+    code = ("import sys\nimport keydance.checkpoint\n"
+            "ck = keydance.checkpoint.load_checkpoint(sys.argv[1])\n"
+            "net, cfg, skeleton = keydance.checkpoint.build_model(ck)\n"
+            "assert type(net).__name__ == 'KeydanceNet' and not net.training\n"
+            "print('\\n'.join(sorted(m for m in sys.modules if m.startswith('keydance'))))")
+    r = subprocess.run([sys.executable, "-c", code, str(REPO / "checkpoints" / "melody.pt")], capture_output=True,
+                       text=True, cwd=REPO, timeout=120, check=False)
+    assert r.returncode == 0, r.stderr[-2000:]
+    loaded = r.stdout.split()
+    assert "keydance.model.family" in loaded and "keydance.checkpoint" in loaded
+    assert [m for m in loaded if m.startswith("keydance.training") or "losses" in m.rsplit(".", 1)[-1]] == []

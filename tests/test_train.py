@@ -17,10 +17,10 @@ import torch
 from conftest import MELODY, needs_data, run_cli
 
 from keydance.checkpoint import load_checkpoint
-from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, build_config, preset
 from keydance.model.config import LossConfig, ModelConfig
 from keydance.skeleton import get_skeleton
+from keydance.training.losses import compute_losses
 
 TINY = {
     "train": {"batches_per_epoch": 2, "batch_size": 4, "checkpoint_every": 1, "val_max_windows": 4,

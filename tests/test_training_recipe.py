@@ -10,14 +10,17 @@ import torch
 from conftest import MELODY, needs_data, run_cli
 from test_train import TINY, _random_batch
 
-from keydance import train as train_mod
 from keydance.checkpoint import load_checkpoint
 from keydance.data.cache import read_index
 from keydance.errors import KeydanceError
-from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, build_config, use_reference_step
 from keydance.model.config import ModelConfig, TrainConfig, apply_overrides
 from keydance.skeleton import get_skeleton
+from keydance.training import data as training_data
+from keydance.training import loop as training_loop
+from keydance.training.curriculum import Curriculum
+from keydance.training.losses import compute_losses
+from keydance.training.runs import hold_run_lock
 
 
 def _small_net():
@@ -49,7 +52,7 @@ def test_training_never_sees_the_test_clips(cache5, tmp_path, monkeypatch):
     split = {c["name"]: c["split"] for c in index["clips"]}
     assert sorted(split.values()) == ["test", "train", "train", "train", "val"]
     seen = {}
-    real_sampler, real_windows = train_mod.WindowSampler, train_mod.validation_windows
+    real_sampler, real_windows = training_data.WindowSampler, training_loop.validation_windows
 
     def sampler(clips, *a, **k):
         seen["train"] = [c.name for c in clips]
@@ -59,11 +62,11 @@ def test_training_never_sees_the_test_clips(cache5, tmp_path, monkeypatch):
         seen["val"] = [c.name for c in clips]
         return real_windows(clips, *a, **k)
 
-    monkeypatch.setattr(train_mod, "WindowSampler", sampler)
-    monkeypatch.setattr(train_mod, "validation_windows", windows)
+    monkeypatch.setattr(training_data, "WindowSampler", sampler)
+    monkeypatch.setattr(training_loop, "validation_windows", windows)
     cfg = build_config("cpu")
     apply_overrides(cfg, TINY)
-    train_mod.train(cfg, [str(cache5)], str(tmp_path / "run"), max_steps=2, progress=False)
+    training_loop.train(cfg, [str(cache5)], str(tmp_path / "run"), max_steps=2, progress=False)
     assert sorted(seen["train"]) == sorted(n for n, s in split.items() if s == "train")
     assert seen["val"] == [n for n, s in split.items() if s == "val"]
     ck = load_checkpoint(tmp_path / "run" / "checkpoint-best.pt")
@@ -99,19 +102,19 @@ def test_fast_step_gives_the_plain_steps_loss_and_gradients(cfg):
 
 def test_learning_rate_schedule():
     c = TrainConfig(lr=2e-3, steps=100, lr_schedule="cosine", warmup_steps=10, lr_final=0.05)
-    cur = train_mod.Curriculum(c)
+    cur = Curriculum(c)
     assert cur.lr(0) == pytest.approx(2e-4) and cur.lr(9) == pytest.approx(2e-3)
     assert cur.lr(10) == pytest.approx(2e-3)
     assert cur.lr(55) == pytest.approx(2e-3 * (0.05 + 0.95 * 0.5))
     assert cur.lr(100) == pytest.approx(1e-4)
     lrs = [cur.lr(s) for s in range(10, 101)]
     assert all(a >= b for a, b in zip(lrs, lrs[1:]))
-    assert train_mod.Curriculum(TrainConfig()).lr(500) == 1e-4  # the paper's: constant
+    assert Curriculum(TrainConfig()).lr(500) == 1e-4  # the paper's: constant
     # a step budget holds the curriculum at its last lengths instead of stopping
     assert cur.lengths(10_000) == cur.lengths(65) == (57, 70)
     assert not cur.done(10_000, step=99) and cur.done(10_000, step=100)
     with pytest.raises(Exception, match="lr_schedule"):
-        train_mod.Curriculum(TrainConfig(lr_schedule="linear"))
+        Curriculum(TrainConfig(lr_schedule="linear"))
 
 
 @needs_data
@@ -136,7 +139,7 @@ def test_cosine_recipe_resumes_exactly(cache5, tmp_path):
 def test_second_run_on_a_folder_stops_naming_the_holder(cache5, tmp_path, tiny_config_path):
     run = tmp_path / "run"
     run.mkdir()
-    lock = train_mod.hold_run_lock(run)  # this process plays the first run
+    lock = hold_run_lock(run)  # this process plays the first run
     try:
         r = run_cli("train", "--preset", "cpu", "--config", tiny_config_path, "--data", cache5, "--out", run,
                     "--quiet", "--max-steps", "1")
@@ -168,7 +171,7 @@ def tiny_config_path(tmp_path):
 
 def test_cosine_can_start_late():
     c = TrainConfig(lr=1e-3, steps=200, lr_schedule="cosine", decay_start=100, lr_final=0.1)
-    cur = train_mod.Curriculum(c)
+    cur = Curriculum(c)
     assert cur.lr(0) == cur.lr(99) == cur.lr(100) == 1e-3
     assert cur.lr(150) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))
     assert cur.lr(200) == pytest.approx(1e-4)
@@ -314,7 +317,7 @@ def test_validation_shared_by_ranks_equals_one_process(cache5, monkeypatch):
     import torch.distributed as dist
 
     from keydance.data.cache import load_clips
-    from keydance.validation import validate, validation_windows
+    from keydance.training.validation import validate, validation_windows
 
     skel = get_skeleton("melody")
     torch.manual_seed(0)

@@ -1,6 +1,6 @@
 """Baselines that evaluation compares the model with. Each exposes ``predict(motion, requests)``
-(see ``keydance.evaluate.PredictFn``). Importing this package registers the RMI model family
-(``keydance.model.registry``), so that its checkpoints load through ``keydance.checkpoint``."""
+(see ``keydance.evaluate.PredictFn``). The RMI model family's checkpoints load through
+``keydance.checkpoint`` (``keydance.model.registry`` imports ``keydance.baselines.rmi``)."""
 
 from keydance.baselines import interpolation, rmi
 

@@ -1,6 +1,6 @@
 """Harvey et al. 2020, "Robust Motion In-betweening" (RMI), retrained on keydance's features: the
-learned baseline of SPEC section 7. Registers the model family "rmi" (``keydance.model.registry``)
-when imported.
+learned baseline of SPEC section 7, and its model family "rmi" (``FAMILY``, found through
+``keydance.model.registry``); ``keydance.training.loop.train_rmi`` trains it.
 
 ``RMINet`` maps canonical-frame batches (``keydance.data.windows``) to frames k1+1..k2 with the
 same forward contract as ``KeydanceNet``; per step t -> t+1 (tta = k2 - t):
@@ -18,7 +18,6 @@ trajectory control, PLU, AMSGrad, the shared curriculum): docs/rmi.md.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import torch
 from torch import nn
@@ -29,9 +28,8 @@ from keydance.model.config import NOT_A_SETTING, TrainConfig, apply_overrides, r
 from keydance.model.config import preset as _main_preset
 from keydance.model.layers import POSE_STATS, CanonicalNet, mlp, scheduled_sampling
 from keydance.model.layout import rmi_out
-from keydance.model.registry import ModelFamily, build_from_checkpoint, register
+from keydance.model.registry import ModelFamily, build_from_checkpoint
 from keydance.skeleton import Skeleton
-from keydance.train import train
 
 KIND = "rmi"
 
@@ -275,7 +273,7 @@ def _rmi_optimizer(params, cfg: RMIConfig):
     return torch.optim.Adam(params, lr=cfg.train.lr, betas=tuple(cfg.optim.betas), amsgrad=cfg.optim.amsgrad)
 
 
-RMI = register(ModelFamily(
+FAMILY = RMI = ModelFamily(
     kind=KIND,
     config_from_dict=RMIConfig.from_dict,
     build_net=lambda cfg, skel: RMINet(cfg.model, skel),
@@ -283,22 +281,7 @@ RMI = register(ModelFamily(
     losses=lambda pred, batch, net, cfg: rmi_losses(pred, batch, net, cfg.loss),
     beta=lambda cfg, cur, epoch: cur.beta(epoch) if cfg.optim.scheduled_sampling else 0.0,
     label="train rmi",
-))
-
-
-def train_rmi(data: list[str] | str, out: str, max_steps: int | None = None, preset: str = "cpu",
-              config: RMIConfig | None = None, resume: bool = False, device: str = "cpu",
-              progress: bool = True, skeleton: str | None = None, max_minutes: float | None = None) -> dict:
-    """Train (or resume) an RMI run in ``out`` with the main model's loop and curriculum (same
-    per-step random draws, same meaning of ``max_steps`` and ``max_minutes``); returns a summary.
-
-    ``config`` overrides ``preset``. Writes RUN/config.json, RUN/metrics.jsonl and
-    RUN/checkpoint-{last,best}.pt (``ck["config"]["kind"] == "rmi"``).
-    """
-    data = [str(data)] if isinstance(data, (str, Path)) else [str(d) for d in data]
-    cfg = config if config is not None else rmi_preset(preset)
-    return train(cfg, data, out, max_steps=max_steps, resume=resume, device=device, progress=progress,
-                 skeleton=skeleton, family=RMI, max_minutes=max_minutes)
+)
 
 
 # ----- inference -----

@@ -37,7 +37,6 @@ def _threads(n: int) -> None:
 def _synthesize(args) -> None:
     from pathlib import Path
 
-    import keydance.baselines  # noqa: F401  (registers the RMI family: its checkpoints load too)
     from keydance.errors import KeydanceError
     from keydance.render.previews import write_previews
     from keydance.synthesis.controls import parse_part_values

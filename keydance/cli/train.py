@@ -28,7 +28,8 @@ def _train(args) -> None:
 
         use_reference_step()
     if args.method == "rmi":
-        from keydance.baselines.rmi import build_rmi_config, train_rmi
+        from keydance.baselines.rmi import build_rmi_config
+        from keydance.training.loop import train_rmi
 
         if args.ablation:
             raise KeydanceError("--ablation applies to the paper's network, not to --method rmi")
@@ -38,7 +39,7 @@ def _train(args) -> None:
                             skeleton=args.skeleton, max_minutes=args.max_minutes)
     else:
         from keydance.model import build_config
-        from keydance.train import train
+        from keydance.training.loop import train
 
         cfg = build_config(args.preset, args.config, args.ablation, args.seed)
         if args.init_from:

@@ -67,7 +67,7 @@ def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator
     that way on the same root path, so those windows keep only the losses that need no
     ground-truth in-between poses (L_key, unless the run is no_key_loss; the root path;
     consistency; L_vfac against the scaled control): ``gt_weight`` is 0 for them and 1 for the
-    others, read by ``keydance.losses.compute_losses``. Their last frame is the keyframe k2, a given pose:
+    others, read by ``keydance.training.losses.compute_losses``. Their last frame is the keyframe k2, a given pose:
     ``arrival`` > 0 keeps its pose and contact reconstruction, weighted as that many recorded
     frames (``arrival_weight``: ``arrival`` for the chosen windows, 0 for the others).
     ``vfac_weight`` != 1 weighs the chosen windows' L_vfac that many times a recorded window's

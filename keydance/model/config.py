@@ -106,7 +106,7 @@ class TrainConfig:
     # request more pull without dropping the pose terms of more windows, as a larger share would.
     vfac_aug_weight: float = 1.0
     # A checkpoint whose network, followed by the following step, gives the control-augmented
-    # windows pose targets that meet their scaled request (keydance.distil), so they keep their
+    # windows pose targets that meet their scaled request (keydance.training.distil), so they keep their
     # whole L_rec (vfac_aug_arrival then weighs their keyframe k2 as that many frames more);
     # "" = none (the windows drop their pose terms).
     vfac_teacher: str = ""
@@ -119,7 +119,7 @@ class TrainConfig:
     fast_parts: str = "limbs"
     # The network's parts that train (names of its top-level modules, e.g.
     # "velocity_factor_controller"); every other weight stays as the run started (a fine-tune
-    # of one pathway; keydance.train.freeze_except). () = all of them (the paper's training).
+    # of one pathway; keydance.training.state.freeze_except). () = all of them (the paper's training).
     trainable: tuple[str, ...] = ()
     val_lengths: tuple[int, ...] = (10, 30, 50)
     val_stride: int = 25

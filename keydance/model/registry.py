@@ -1,13 +1,15 @@
 """The model families keydance can train and load, by the ``kind`` their configs carry.
 
-A family registers itself where its last ingredient is defined: the paper's network
-("keydance", configs without a ``kind`` key) in ``keydance.losses``, the RMI baseline ("rmi")
-in ``keydance.baselines.rmi``. The training loop and checkpoint loading ask this registry;
-they never import a family themselves.
+``FAMILY_MODULES`` names, for each kind, the module whose ``FAMILY`` defines it: the paper's
+network ("keydance", configs without a ``kind`` key) in ``keydance.model.family``, the RMI
+baseline ("rmi") in ``keydance.baselines.rmi``. ``family_of`` imports that module on first use,
+so loading a checkpoint imports its own family and nothing else (no training code). The
+training loop and checkpoint loading ask this registry; they never import a family themselves.
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -36,12 +38,8 @@ class ModelFamily:
     label: str = "train"  # the progress bar's
 
 
-_FAMILIES: dict[str, ModelFamily] = {}
-
-
-def register(family: ModelFamily) -> ModelFamily:
-    _FAMILIES[family.kind] = family
-    return family
+#: kind -> the module whose ``FAMILY`` is that kind's ModelFamily (imported by ``family_of``).
+FAMILY_MODULES = {DEFAULT_KIND: "keydance.model.family", "rmi": "keydance.baselines.rmi"}
 
 
 def kind_of(config: dict) -> str:
@@ -49,13 +47,12 @@ def kind_of(config: dict) -> str:
 
 
 def family_of(config: dict) -> ModelFamily:
-    """The registered family of a config dict (a checkpoint's ``config``, or ``cfg.to_dict()``)."""
+    """The family of a config dict (a checkpoint's ``config``, or ``cfg.to_dict()``), its module
+    imported on first use."""
     kind = kind_of(config)
-    if kind not in _FAMILIES:
-        known = ", ".join(sorted(_FAMILIES)) or "none"
-        raise KeydanceError(f"model kind {kind!r} is not registered (registered: {known}); "
-                            f"import keydance.baselines to load a baseline's checkpoint")
-    return _FAMILIES[kind]
+    if kind not in FAMILY_MODULES:
+        raise KeydanceError(f"model kind {kind!r} is not known (known: {', '.join(sorted(FAMILY_MODULES))})")
+    return importlib.import_module(FAMILY_MODULES[kind]).FAMILY
 
 
 def build_from_checkpoint(ck: dict):

@@ -1,5 +1,5 @@
-"""A training run's folder: its lock (one run per folder), config.json and metrics.jsonl, and the
-description of the machine that ran it."""
+"""A training run's folder: opening it (fresh or resumed), its lock (one run per folder),
+config.json and metrics.jsonl, and the description of the machine that ran it."""
 
 from __future__ import annotations
 
@@ -8,7 +8,9 @@ import os
 import platform
 from pathlib import Path
 
+from keydance.checkpoint import load_checkpoint
 from keydance.errors import KeydanceError, atomic_write
+from keydance.training.distributed import Distributed
 
 
 def machine() -> str:
@@ -56,3 +58,23 @@ def start_run_logs(run: Path, cfg, resumed_at: int | None) -> None:
                 pass
         with atomic_write(metrics_log, "w") as fh:
             fh.write("".join(x + "\n" for x in keep))
+
+
+def open_run(out: str, resume: bool, dist: Distributed):
+    """(run folder, its lock or None, the checkpoint to resume or None). Rank 0 makes the folder,
+    holds its lock and clears half-written temporaries; a fresh run refuses a used folder."""
+    run = Path(out)
+    lock = None
+    if dist.main:
+        run.mkdir(parents=True, exist_ok=True)
+        lock = hold_run_lock(run)
+        for stale in run.glob(".checkpoint-*.pt.*.tmp"):  # half-written by a killed run
+            stale.unlink(missing_ok=True)
+    last_path = run / "checkpoint-last.pt"
+    if resume:
+        if not last_path.is_file():
+            raise KeydanceError("--resume: no checkpoint-last.pt to resume from", run)
+        return run, lock, load_checkpoint(last_path)
+    if last_path.exists() and dist.main:
+        raise KeydanceError("run folder already has a checkpoint; pass --resume or choose a new --out", run)
+    return run, lock, None

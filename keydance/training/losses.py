@@ -3,9 +3,7 @@
 L = 0.3 L_rec + 0.2 L_con + 0.15 L_root + 0.2 L_key + 0.15 L_vfac, L_con = L_bone +
 L_contact + L_velocity. L_rec is the MSE of z-scored quantities (each group by the model's
 normalisation statistics); the geometric terms are in units of ``length_unit_cm``.
-
-Also registers the paper's network as the model family "keydance" (``keydance.model.registry``):
-these losses are the last of its ingredients.
+``keydance_losses`` is the "keydance" model family's loss (``keydance.model.family``).
 """
 
 from __future__ import annotations
@@ -14,7 +12,6 @@ import torch
 
 from keydance.model.config import LossConfig, RunConfig
 from keydance.model.network import KeydanceNet
-from keydance.model.registry import DEFAULT_KIND, ModelFamily, register
 
 
 def _mse_over_frames(x: torch.Tensor) -> torch.Tensor:
@@ -105,15 +102,6 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
             "root": root, "key": key, "vfac": vfac}
 
 
-def _keydance_losses(pred: dict, batch: dict, net: KeydanceNet, cfg: RunConfig) -> dict:
+def keydance_losses(pred: dict, batch: dict, net: KeydanceNet, cfg: RunConfig) -> dict:
+    """The losses of a batch under a run's config (the key loss off under ``no_key_loss``)."""
     return compute_losses(pred, batch, net, cfg.loss, batch["bones"], use_key=not cfg.train.no_key_loss)
-
-
-KEYDANCE = register(ModelFamily(
-    kind=DEFAULT_KIND,
-    config_from_dict=RunConfig.from_dict,
-    build_net=lambda cfg, skel: KeydanceNet(cfg.model, skel),
-    optimizer=lambda params, cfg: torch.optim.Adam(params, lr=cfg.train.lr),
-    losses=_keydance_losses,
-    beta=lambda cfg, cur, epoch: cur.beta(epoch),
-))

@@ -9,244 +9,30 @@ from __future__ import annotations
 
 import json
 import logging
-import math
-import os
-import random
 import signal
 import threading
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-import keydance.losses  # noqa: F401  (registers the "keydance" model family)
-from keydance.checkpoint import load_checkpoint, save_checkpoint
-from keydance.curriculum import Curriculum
-from keydance.data.cache import load_clips, prepare, read_index
+from keydance.checkpoint import save_checkpoint
 from keydance.data.augment import scale_factor_controls
-from keydance.data.windows import WindowSampler, to_torch, window_stats
-from keydance.distil import FollowTeacher, check_resumed_teacher
+from keydance.data.windows import to_torch
 from keydance.errors import KeydanceError
 from keydance.features import FEATURE_VERSION
 from keydance.model.registry import ModelFamily, family_of
-from keydance.runs import hold_run_lock, machine, start_run_logs
-from keydance.skeleton import Skeleton
-from keydance.validation import validate, validation_windows
+from keydance.training.curriculum import Curriculum
+from keydance.training.data import TrainingData, control_stats, examples, load_training_data
+from keydance.training.distil import FollowTeacher, check_resumed_teacher
+from keydance.training.distributed import Distributed, setup_distributed
+from keydance.training.runs import machine, open_run, start_run_logs
+from keydance.training.state import Progress, build_network, initial_weights, restore, set_seed
+from keydance.training.validation import validate, validation_windows
 
 log = logging.getLogger(__name__)
-
-
-def set_seed(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-def resolve_data(paths: list[str], run_dir: Path, skeleton: str | None = None) -> Path:
-    """A prepared cache for the given data: the path itself if it is one, else RUN/cache."""
-    if len(paths) == 1 and (Path(paths[0]) / "index.json").is_file():
-        return Path(paths[0])
-    cache = run_dir / "cache"
-    prepare(paths, cache, skeleton=skeleton, progress=False)
-    return cache
-
-
-@dataclass
-class Distributed:
-    """This process's place in a torchrun job (world 1, rank 0 without one)."""
-
-    world: int
-    rank: int
-    device: torch.device
-    host_group: object = None  # a gloo group for host-side flags when the main group is nccl
-
-    @property
-    def ddp(self) -> bool:
-        return self.world > 1
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def setup_distributed(device: str) -> Distributed:
-    """Join the torchrun process group if there is one (nccl on GPUs, gloo on CPUs). On GPUs a
-    second, gloo group carries the per-step stop flags, so agreeing on a stop is a host-to-host
-    exchange and never a device sync."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    host_group = None
-    if device == "cuda" and not torch.cuda.is_available():
-        raise KeydanceError("--device cuda was asked for but no CUDA GPU is available")
-    if world > 1:
-        import torch.distributed as dist
-
-        if not dist.is_initialized():
-            dist.init_process_group("nccl" if device == "cuda" else "gloo")
-        if device == "cuda":
-            torch.cuda.set_device(local)
-            host_group = dist.new_group(backend="gloo")
-    return Distributed(world, rank, torch.device(device if device != "cuda" else f"cuda:{local}"), host_group)
-
-
-def open_run(out: str, resume: bool, dist: Distributed):
-    """(run folder, its lock or None, the checkpoint to resume or None). Rank 0 makes the folder,
-    holds its lock and clears half-written temporaries; a fresh run refuses a used folder."""
-    run = Path(out)
-    lock = None
-    if dist.main:
-        run.mkdir(parents=True, exist_ok=True)
-        lock = hold_run_lock(run)
-        for stale in run.glob(".checkpoint-*.pt.*.tmp"):  # half-written by a killed run
-            stale.unlink(missing_ok=True)
-    last_path = run / "checkpoint-last.pt"
-    if resume:
-        if not last_path.is_file():
-            raise KeydanceError("--resume: no checkpoint-last.pt to resume from", run)
-        return run, lock, load_checkpoint(last_path)
-    if last_path.exists() and dist.main:
-        raise KeydanceError("run folder already has a checkpoint; pass --resume or choose a new --out", run)
-    return run, lock, None
-
-
-@dataclass
-class TrainingData:
-    index: dict  # the cache's index.json
-    skeleton: Skeleton
-    train_clips: list  # with the tempo copies
-    val_clips: list  # the 'val' split's, never 'test'
-    sampler: WindowSampler
-
-    @property
-    def split(self) -> dict[str, str]:
-        """{clip: 'train' | 'val' | 'test'}, as every checkpoint stores it."""
-        return {c["name"]: c["split"] for c in self.index["clips"]}
-
-    @property
-    def excluded(self) -> dict[str, list[list[int]]]:
-        """{training clip: [[first, last + 1], ...]}: the frames training leaves out (shared with
-        a validation or test clip, or repeating another training clip), as every checkpoint stores it."""
-        return {c["name"]: c["excluded"] for c in self.index["clips"] if c.get("excluded")}
-
-
-def load_training_data(tc, data: list[str], run: Path, skeleton: str | None, dist: Distributed) -> TrainingData:
-    """The prepared cache (rank 0 prepares it; the others are told where), split into training
-    clips (with their tempo copies) and validation clips, and the training window sampler."""
-    if dist.ddp:
-        import torch.distributed as tdist
-
-        tdist.barrier()  # rank 0 made the folder and prepared nothing yet
-        cache = resolve_data(data, run, skeleton) if dist.main else None
-        obj = [str(cache) if cache else None]
-        tdist.broadcast_object_list(obj, src=0)
-        cache = Path(obj[0])
-    else:
-        cache = resolve_data(data, run, skeleton)
-    index = read_index(cache)
-    skel = Skeleton.from_dict(index["skeleton"])
-    train_clips = load_clips(cache, index, split="train")
-    val_clips = load_clips(cache, index, split="val")  # never the test clips
-    if not val_clips and dist.main:
-        log.warning("the data has no validation clips (prepare --val-fraction); training without validation")
-    if not train_clips:
-        raise KeydanceError("no training clips in the data", cache)
-    if tc.tempo:
-        from dataclasses import replace
-
-        from keydance.data.augment import retime_features
-
-        train_clips = train_clips + [replace(c, name=f"{c.name}@x{s:g}", features=retime_features(c.features, skel, s))
-                                     for s in tc.tempo for c in train_clips]
-    sampler = WindowSampler(train_clips, skel, mirror=tc.mirror)
-    if sampler.lengths.max() < tc.min_len_start + 2:
-        raise KeydanceError("every training clip is shorter than the shortest transition", cache)
-    return TrainingData(index, skel, train_clips, val_clips, sampler)
-
-
-def initial_weights(cfg, data: TrainingData) -> dict:
-    """The checkpoint of ``train.init_from`` (a fine-tune's start), refused unless its network
-    config, skeleton and train/validation/test split are the run's."""
-    from keydance.checkpoint import load_checkpoint
-
-    path = cfg.train.init_from
-    ck = load_checkpoint(path)
-    if ck["config"].get("model") != cfg.to_dict()["model"]:
-        raise KeydanceError("train.init_from: the checkpoint's network config is not the run's (same preset, "
-                            "same model options)", path)
-    if ck["skeleton"].get("name") != data.skeleton.name:
-        raise KeydanceError(f"train.init_from: the checkpoint is on skeleton {ck['skeleton'].get('name')!r}, "
-                            f"the data on {data.skeleton.name!r}", path)
-    if ck.get("split") != data.split or ck.get("excluded", {}) != data.excluded:
-        raise KeydanceError("train.init_from: the checkpoint's train/validation/test split (or the stretches "
-                            "it left out of training) is not the data's (test motion could slip into training)", path)
-    return ck
-
-
-def build_network(family: ModelFamily, cfg, data: TrainingData, ck: dict | None, dist: Distributed):
-    """(net, the module to call: net or its DDP wrapper): a resumed run's weights, or fresh
-    weights with normalisation statistics measured on training windows."""
-    net = family.build_net(cfg, data.skeleton).to(dist.device)
-    if ck is not None:
-        net.load_state_dict(ck["model"])
-    else:
-        window = getattr(cfg.model, "window", None)  # the controllers' (a family without them has none)
-        stats = window_stats(data.sampler, np.random.default_rng([cfg.train.seed, 12345]),
-                             None if window is None else window // 2)
-        net.set_stats(stats)
-        net.to(dist.device)
-    freeze_except(net, cfg.train.trainable, cfg.source)  # before DDP, which then leaves the frozen weights out
-    if cfg.train.compile:
-        from keydance.model.compiled import compile_per_frame
-
-        compile_per_frame(net)
-    if not dist.ddp:
-        return net, net
-    from torch.nn.parallel import DistributedDataParallel
-
-    return net, DistributedDataParallel(net, device_ids=[dist.device.index] if dist.device.type == "cuda" else None)
-
-
-def freeze_except(net: torch.nn.Module, trainable: tuple[str, ...], source: str | None = None) -> None:
-    """Leave only the top-level modules named in ``trainable`` to train (all when it is empty).
-    A name that is not one of the network's modules with weights is refused, naming ``source``
-    (the config file it came from), so that a typo cannot freeze the whole network."""
-    if not trainable:
-        return
-    modules = {name for name, m in net.named_children() if any(True for _ in m.parameters())}
-    unknown = [name for name in trainable if name not in modules]
-    if unknown:
-        raise KeydanceError(f"train.trainable: {', '.join(map(repr, unknown))} is not a part of this network "
-                            f"with weights; choose from {', '.join(sorted(modules))}", source)
-    for name, p in net.named_parameters():
-        p.requires_grad_(name.split(".", 1)[0] in trainable)
-
-
-@dataclass
-class Progress:
-    """Where training is: saved in every checkpoint, restored on resume."""
-
-    step: int = 0
-    epoch: int = 0
-    batch_in_epoch: int = 0
-    best: float = math.inf  # best mean validation LRP so far
-    wall: float = 0.0  # seconds trained by the processes before this one
-
-
-def restore(ck: dict | None, opt, path: Path) -> Progress:
-    """The optimiser state, progress and torch RNG of a checkpoint (nothing without one)."""
-    if ck is None:
-        return Progress()
-    if "optimizer" not in ck:
-        raise KeydanceError("this checkpoint has no optimiser state (a slimmed, shipped model); "
-                            "it cannot be resumed", path)
-    opt.load_state_dict(ck["optimizer"])
-    torch.set_rng_state(ck["rng"]["torch"])
-    return Progress(ck["step"], ck["epoch"], ck["curriculum"]["batch_in_epoch"], ck.get("best_val") or math.inf,
-                    ck.get("wall_time_s") or 0.0)
 
 
 def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: bool = False,
@@ -296,6 +82,24 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     return {"step": p.step, "epoch": p.epoch, "best_val": p.best, "run": str(run)}
 
 
+def train_rmi(data: list[str] | str, out: str, max_steps: int | None = None, preset: str = "cpu",
+              config=None, resume: bool = False, device: str = "cpu",
+              progress: bool = True, skeleton: str | None = None, max_minutes: float | None = None) -> dict:
+    """Train (or resume) an RMI run in ``out`` with the main model's loop and curriculum (same
+    per-step random draws, same meaning of ``max_steps`` and ``max_minutes``); returns a summary.
+
+    ``config`` (a ``keydance.baselines.rmi.RMIConfig``) overrides ``preset``. Writes RUN/config.json, RUN/metrics.jsonl and
+    RUN/checkpoint-{last,best}.pt (``ck["config"]["kind"] == "rmi"``).
+    """
+    from keydance.baselines.rmi import FAMILY, rmi_preset
+
+    data = [str(data)] if isinstance(data, (str, Path)) else [str(d) for d in data]
+    cfg = config if config is not None else rmi_preset(preset)
+    return train(cfg, data, out, max_steps=max_steps, resume=resume, device=device, progress=progress,
+                 skeleton=skeleton, family=FAMILY, max_minutes=max_minutes)
+
+
+
 class TrainingLoop:
     """The steps of one training process, with logging, validation and checkpoints (rank 0)."""
 
@@ -330,8 +134,8 @@ class TrainingLoop:
             "skeleton": self.data.skeleton.to_dict(), "feature_version": FEATURE_VERSION,
             "step": p.step, "epoch": p.epoch, "curriculum": curriculum,
             "rng": {"torch": torch.get_rng_state(), "numpy_seed": tc.seed}, "best_val": p.best,
-            "data_stats": _control_stats(index),
-            "examples": _examples(self.data.train_clips, self.data.skeleton, index),
+            "data_stats": control_stats(index),
+            "examples": examples(self.data.train_clips, self.data.skeleton, index),
             "wall_time_s": self.wall_s(), "machine": machine(), "data": self.data_paths,
             "split": self.data.split, "excluded": self.data.excluded,
             **({} if self.teacher is None else {"teacher_sha256": self.teacher.sha256}),
@@ -489,25 +293,3 @@ def stop_signals():
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
-
-
-def _control_stats(index: dict) -> dict:
-    """What synthesis needs to pick defaults and warn about out-of-range controls."""
-    s = index["stats"]
-    keys = ("velocity_factor_median", "velocity_factor_p99", "root_speed_p99", "root_height_range")
-    return {k: s[k] for k in keys if k in s}
-
-
-def _examples(clips, skel: Skeleton, index: dict, frames: int = 300) -> dict:
-    """A short stretch of one training clip (global cm), for the demo's keyframes and controls."""
-    from keydance.features import positions_from_features
-
-    c = max(clips, key=lambda c: c.features.num_frames)
-    f = c.features
-    n = min(frames, f.num_frames)
-    pos = positions_from_features(f.root_position[:n].astype(np.float64), f.facing_angle[:n].astype(np.float64),
-                                  f.local_positions[:n].astype(np.float64), skel.root_index)
-    fps = next((float(e["fps"]) for e in index["clips"] if e["name"] == c.name and "fps" in e), 30.0)
-    start = c.piece[0] if c.piece else 0
-    return {"name": c.name, "split": "train", "start": start, "positions": torch.tensor(pos, dtype=torch.float32),
-            "fps": fps}

@@ -1,0 +1,105 @@
+"""A run's starting point and its saved progress: seeding, the network's first weights (fresh,
+resumed or a fine-tune's ``init_from``), and the optimiser, progress and RNG a checkpoint restores."""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from keydance.checkpoint import load_checkpoint
+from keydance.data.windows import window_stats
+from keydance.errors import KeydanceError
+from keydance.model.registry import ModelFamily
+from keydance.training.data import TrainingData
+from keydance.training.distributed import Distributed
+
+
+def set_seed(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def initial_weights(cfg, data: TrainingData) -> dict:
+    """The checkpoint of ``train.init_from`` (a fine-tune's start), refused unless its network
+    config, skeleton and train/validation/test split are the run's."""
+    path = cfg.train.init_from
+    ck = load_checkpoint(path)
+    if ck["config"].get("model") != cfg.to_dict()["model"]:
+        raise KeydanceError("train.init_from: the checkpoint's network config is not the run's (same preset, "
+                            "same model options)", path)
+    if ck["skeleton"].get("name") != data.skeleton.name:
+        raise KeydanceError(f"train.init_from: the checkpoint is on skeleton {ck['skeleton'].get('name')!r}, "
+                            f"the data on {data.skeleton.name!r}", path)
+    if ck.get("split") != data.split or ck.get("excluded", {}) != data.excluded:
+        raise KeydanceError("train.init_from: the checkpoint's train/validation/test split (or the stretches "
+                            "it left out of training) is not the data's (test motion could slip into training)", path)
+    return ck
+
+
+def build_network(family: ModelFamily, cfg, data: TrainingData, ck: dict | None, dist: Distributed):
+    """(net, the module to call: net or its DDP wrapper): a resumed run's weights, or fresh
+    weights with normalisation statistics measured on training windows."""
+    net = family.build_net(cfg, data.skeleton).to(dist.device)
+    if ck is not None:
+        net.load_state_dict(ck["model"])
+    else:
+        window = getattr(cfg.model, "window", None)  # the controllers' (a family without them has none)
+        stats = window_stats(data.sampler, np.random.default_rng([cfg.train.seed, 12345]),
+                             None if window is None else window // 2)
+        net.set_stats(stats)
+        net.to(dist.device)
+    freeze_except(net, cfg.train.trainable, cfg.source)  # before DDP, which then leaves the frozen weights out
+    if cfg.train.compile:
+        from keydance.model.compiled import compile_per_frame
+
+        compile_per_frame(net)
+    if not dist.ddp:
+        return net, net
+    from torch.nn.parallel import DistributedDataParallel
+
+    return net, DistributedDataParallel(net, device_ids=[dist.device.index] if dist.device.type == "cuda" else None)
+
+
+def freeze_except(net: torch.nn.Module, trainable: tuple[str, ...], source: str | None = None) -> None:
+    """Leave only the top-level modules named in ``trainable`` to train (all when it is empty).
+    A name that is not one of the network's modules with weights is refused, naming ``source``
+    (the config file it came from), so that a typo cannot freeze the whole network."""
+    if not trainable:
+        return
+    modules = {name for name, m in net.named_children() if any(True for _ in m.parameters())}
+    unknown = [name for name in trainable if name not in modules]
+    if unknown:
+        raise KeydanceError(f"train.trainable: {', '.join(map(repr, unknown))} is not a part of this network "
+                            f"with weights; choose from {', '.join(sorted(modules))}", source)
+    for name, p in net.named_parameters():
+        p.requires_grad_(name.split(".", 1)[0] in trainable)
+
+
+@dataclass
+class Progress:
+    """Where training is: saved in every checkpoint, restored on resume."""
+
+    step: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0
+    best: float = math.inf  # best mean validation LRP so far
+    wall: float = 0.0  # seconds trained by the processes before this one
+
+
+def restore(ck: dict | None, opt, path: Path) -> Progress:
+    """The optimiser state, progress and torch RNG of a checkpoint (nothing without one)."""
+    if ck is None:
+        return Progress()
+    if "optimizer" not in ck:
+        raise KeydanceError("this checkpoint has no optimiser state (a slimmed, shipped model); "
+                            "it cannot be resumed", path)
+    opt.load_state_dict(ck["optimizer"])
+    torch.set_rng_state(ck["rng"]["torch"])
+    return Progress(ck["step"], ck["epoch"], ck["curriculum"]["batch_in_epoch"], ck.get("best_val") or math.inf,
+                    ck.get("wall_time_s") or 0.0)
