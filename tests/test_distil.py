@@ -1,4 +1,5 @@
-"""The teacher of the control-augmented windows (keydance.training.distil, train.vfac_teacher)."""
+"""The teacher of the control-augmented windows (keydance.synthesis.teacher, passed in to training;
+train.vfac_teacher)."""
 
 from __future__ import annotations
 
@@ -16,11 +17,13 @@ from keydance.checkpoint import load_checkpoint, save_checkpoint
 from keydance.data.augment import scale_factor_controls
 from keydance.data.cache import load_clips, read_index
 from keydance.data.windows import WindowSampler
-from keydance.training.distil import TARGETS, FollowTeacher
 from keydance.errors import KeydanceError
 from keydance.features import compute_features, positions_from_features
 from keydance.kinematics import velocity_factors
+from keydance.model import build_config
 from keydance.skeleton import get_skeleton
+from keydance.synthesis.teacher import TARGETS, FollowTeacher
+from keydance.training.loop import train
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "melody.pt"
 
@@ -90,6 +93,17 @@ def test_a_teacher_of_another_skeleton_is_refused_naming_it():
     with pytest.raises(KeydanceError, match="vfac_teacher is a 'cyprus' model") as err:
         FollowTeacher(str(cyprus), get_skeleton("melody"))
     assert str(cyprus) in str(err.value)
+
+
+@needs_data
+def test_train_takes_the_teacher_exactly_when_the_config_asks_for_one(cache5, tmp_path):  # noqa: F811
+    asks = build_config("cpu", str(_config(tmp_path, "t.json", str(SHIPPED))))
+    with pytest.raises(KeydanceError, match="no teacher was passed"):
+        train(asks, [str(cache5)], str(tmp_path / "a"), max_steps=1, progress=False)
+    plain = build_config("cpu", str(_config(tmp_path, "p.json")))
+    with pytest.raises(KeydanceError, match="train.vfac_teacher is not set"):
+        train(plain, [str(cache5)], str(tmp_path / "b"), max_steps=1, progress=False,
+              teacher=FollowTeacher(str(SHIPPED)))
 
 
 def _config(tmp_path, name, teacher=""):

@@ -137,6 +137,13 @@ def test_the_lazy_upward_imports_are_inside_functions():
         assert not [n for n in named if n == target or target.startswith(n + ".")], (module, target)
 
 
+def test_training_imports_no_synthesis():
+    """A teacher (which runs inference and the following step) is passed in to training."""
+    for name, edges in import_graph().items():
+        if name == "keydance.training" or name.startswith("keydance.training."):
+            assert not [e for e in edges if e.startswith("keydance.synthesis")], name
+
+
 def test_nothing_imports_the_cli():
     for name, edges in import_graph().items():
         if name.startswith("keydance.cli") or name == "keydance.__main__":

@@ -46,12 +46,29 @@ def _train(args) -> None:
             cfg.train.init_from = str(args.init_from)
         summary = train(cfg, args.data, args.out, max_steps=args.max_steps, resume=args.resume,
                         device=args.device, progress=not args.quiet, skeleton=args.skeleton,
-                        no_compile=args.no_compile, max_minutes=args.max_minutes)
+                        no_compile=args.no_compile, max_minutes=args.max_minutes,
+                        teacher=_teacher(cfg, args.out, args.resume))
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"step {summary['step']}, epoch {summary['epoch']}, best validation LRP "
               f"{summary['best_val']:.2f} -> {summary['run']}")
+
+
+def _teacher(cfg, out, resume: bool):
+    """The control-augmented windows' teacher when the run's config asks for one
+    (``train.vfac_teacher``; a resumed run's own config.json decides), else None."""
+    path = cfg.train.vfac_teacher
+    saved = Path(out) / "config.json"
+    if resume and saved.is_file():
+        import json
+
+        path = json.loads(saved.read_text()).get("train", {}).get("vfac_teacher", "")
+    if not path:
+        return None
+    from keydance.synthesis.teacher import FollowTeacher
+
+    return FollowTeacher(path)
 
 
 def _plot_training(args) -> None:

@@ -1,89 +1,42 @@
-"""A teacher for the control-augmented windows: a trained network plus the following step.
-
-Control augmentation (``keydance.data.augment.scale_factor_controls``) asks some windows of a
-batch for faster (or slower) body parts than the recording moves. No recording moves that way on
-the same root path, so on its own the augmentation drops those windows' pose terms. With
-``train.vfac_teacher`` set, a frozen network (a checkpoint) runs each such window on its scaled
-request, lands on its keyframes the way inference does (``keydance.synthesis.inference``), and
-the following step (``keydance.synthesis.follow``) makes that motion meet the request. The
-result's pose, facing, contacts and velocities become the window's targets, so its whole L_rec
-stays: the student learns to do by itself what the teacher needs the following step for.
-"""
+"""What training knows of a teacher for the control-augmented windows (``train.vfac_teacher``):
+an object passed in to ``keydance.training.loop.train`` (``keydance.synthesis.teacher.FollowTeacher``,
+which ``keydance train`` builds), never imported here, so training does not import synthesis.
+The teacher gives the windows that control augmentation asks for other velocity factors pose
+targets that meet the request, so they keep their whole L_rec."""
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 
-from keydance.checkpoint import build_model, load_checkpoint_and_digest
 from keydance.errors import KeydanceError
-from keydance.features import compute_features, positions_from_features
 from keydance.skeleton import Skeleton
-from keydance.synthesis.follow import follow_factors
-from keydance.synthesis.inference import land_on_keys, network_positions
-
-#: The per-window arrays the teacher replaces on frames 1..N (the root path and the velocity
-#: factors are the request; frame 0 is keyframe k1 and stays as recorded).
-TARGETS = ("local", "facing", "contacts", "vel")
 
 
-class FollowTeacher:
-    """A frozen network plus the following step, giving control-augmented windows their targets."""
+class Teacher(Protocol):
+    path: str  # the checkpoint it was built from (``train.vfac_teacher``)
+    sha256: str  # that file's SHA-256, kept in the run's checkpoints
 
-    def __init__(self, path: str, skeleton: Skeleton, device="cpu"):
-        #: the file's SHA-256, kept in the run's checkpoints: a resume with another teacher
-        #: behind the same path would not be exact (``check_resumed_teacher``)
-        ck, self.sha256 = load_checkpoint_and_digest(path)
-        net, _, teacher_skeleton = build_model(ck)
-        if teacher_skeleton.joints != skeleton.joints:
-            raise KeydanceError(f"train.vfac_teacher is a {teacher_skeleton.name!r} model "
-                                f"({teacher_skeleton.num_joints} joints); the training data is "
-                                f"{skeleton.name!r} ({skeleton.num_joints} joints)", path)
-        self.net = net.to(device).eval()
-        for p in self.net.parameters():
-            p.requires_grad_(False)
-        self.skeleton, self.device = skeleton, device
-        self.path = path
-
-    def motion(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
-        """Canonical (B, N+1, ...) windows -> the teacher's global positions (B, N+1, J, 3) cm,
-        frames k1..k2: the network on each window's request, landed on its keyframes, then made to
-        follow its velocity factors."""
-        r = self.skeleton.root_index
-        pred = network_positions(self.net, arrays, self.device)
-
-        def key(i):
-            return positions_from_features(arrays["root"][:, i].astype(np.float64),
-                                           arrays["facing"][:, i].astype(np.float64),
-                                           arrays["local"][:, i].astype(np.float64), r)
-
-        pos = land_on_keys(pred, key(0), key(-1))
-        return follow_factors(pos, arrays["vfac"][:, 1:], self.skeleton)
+    def attach(self, skeleton: Skeleton, device) -> None:
+        """Serve windows of the training data's ``skeleton`` on ``device`` (or refuse them)."""
 
     def __call__(self, arrays: dict[str, np.ndarray], chosen: np.ndarray) -> dict[str, np.ndarray]:
-        """The batch with the ``chosen`` windows' TARGETS (frames 1..N) replaced by the teacher's
-        motion and every window's ``gt_weight`` 1 (all windows keep their whole L_rec; an
-        ``arrival_weight`` stays, weighing the chosen windows' keyframe k2 more). The
-        contacts are ``compute_features``' rule on the window alone: feet near their lowest height
-        over its N+1 frames, where the recorded ones are measured over the whole clip."""
-        out = dict(arrays)
-        out["gt_weight"] = np.ones(len(arrays["root"]), np.float32)
-        idx = np.flatnonzero(chosen)
-        if not idx.size:
-            return out
-        pos = self.motion({k: v[idx] for k, v in arrays.items()})
-        for k in TARGETS:
-            out[k] = arrays[k].copy()
-        for b, i in enumerate(idx):
-            f = compute_features(pos[b], self.skeleton)
-            facing = np.unwrap(f.facing_angle)  # canonical: unwrapped, from keyframe k1's
-            out["local"][i, 1:] = f.local_positions[1:]
-            out["facing"][i, 1:] = facing[1:] - facing[0] + arrays["facing"][i, 0]
-            out["contacts"][i, 1:] = f.contacts[1:]
-            out["vel"][i, 1:] = f.velocities[1:]
-        return out
+        """The batch with the ``chosen`` windows' targets replaced and every ``gt_weight`` 1."""
 
 
-def check_resumed_teacher(ck: dict, teacher: FollowTeacher | None) -> None:
+def check_teacher(cfg, teacher: Teacher | None) -> None:
+    """A teacher is passed exactly when the config asks for one, and it is that file."""
+    path = getattr(cfg.train, "vfac_teacher", "")
+    if path and teacher is None:
+        raise KeydanceError("train.vfac_teacher is set but no teacher was passed to train() (keydance train "
+                            "builds one: keydance.synthesis.teacher.FollowTeacher)", path)
+    if teacher is not None and str(teacher.path) != str(path):
+        raise KeydanceError(f"the teacher passed to train() is {teacher.path}, but train.vfac_teacher is "
+                            f"{path or 'not set'}", getattr(cfg, "source", None))
+
+
+def check_resumed_teacher(ck: dict, teacher: Teacher | None) -> None:
     """Refuse to resume a run whose teacher file is not the one it was trained with (a run saved
     before checkpoints kept the teacher's SHA-256 is not checked)."""
     kept = ck.get("teacher_sha256")

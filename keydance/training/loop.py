@@ -26,7 +26,7 @@ from keydance.features import FEATURE_VERSION
 from keydance.model.registry import ModelFamily, family_of
 from keydance.training.curriculum import Curriculum
 from keydance.training.data import TrainingData, control_stats, examples, load_training_data
-from keydance.training.distil import FollowTeacher, check_resumed_teacher
+from keydance.training.distil import Teacher, check_resumed_teacher, check_teacher
 from keydance.training.distributed import Distributed, setup_distributed
 from keydance.training.runs import machine, open_run, start_run_logs
 from keydance.training.state import Progress, build_network, initial_weights, restore, set_seed
@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: bool = False,
           device: str = "cpu", progress: bool = True, skeleton: str | None = None,
           family: ModelFamily | None = None, no_compile: bool = False,
-          max_minutes: float | None = None) -> dict:
+          max_minutes: float | None = None, teacher: Teacher | None = None) -> dict:
     """Train (or resume) a run in ``out``; returns a summary. Under torchrun, uses DDP.
 
     ``max_minutes`` stops this process after that much wall clock (the step in flight finishes,
@@ -46,12 +46,17 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
 
     ``family`` defaults to the registry's for ``cfg``'s kind (``keydance.model.registry``).
     ``no_compile`` turns ``train.compile`` off, a resumed run's too (the numbers are the same to
-    float tolerance; a resumed compiled run recompiles for every new shape at first)."""
+    float tolerance; a resumed compiled run recompiles for every new shape at first).
+
+    ``teacher``: the control-augmented windows' teacher, passed exactly when the config sets
+    ``train.vfac_teacher`` (``keydance.synthesis.teacher.FollowTeacher``; ``keydance train``
+    builds it)."""
     family = family or family_of(cfg.to_dict())
     dist = setup_distributed(device)
     run, lock, ck = open_run(out, resume, dist)
     if ck is not None:
         cfg = family.config_from_dict(ck["config"])
+    check_teacher(cfg, teacher)
     if no_compile and hasattr(cfg.train, "compile"):
         cfg.train.compile = False
     set_seed(cfg.train.seed)
@@ -65,7 +70,7 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     net, model = build_network(family, cfg, td, ck or init, dist)
     opt = family.optimizer([p for p in net.parameters() if p.requires_grad], cfg)
     loop = TrainingLoop(family, cfg, dist, run, td, net, model, opt, restore(ck, opt, run / "checkpoint-last.pt"),
-                        [str(d) for d in data])
+                        [str(d) for d in data], teacher)
     if ck is not None:
         check_resumed_teacher(ck, loop.teacher)
     if dist.main:
@@ -104,7 +109,7 @@ class TrainingLoop:
     """The steps of one training process, with logging, validation and checkpoints (rank 0)."""
 
     def __init__(self, family: ModelFamily, cfg, dist: Distributed, run: Path, data: TrainingData, net, model, opt,
-                 progress: Progress, data_paths: list[str]):
+                 progress: Progress, data_paths: list[str], teacher: Teacher | None = None):
         self.family, self.cfg, self.dist, self.data = family, cfg, dist, data
         self.net, self.model, self.opt, self.progress = net, model, opt, progress
         self.data_paths = data_paths
@@ -120,7 +125,9 @@ class TrainingLoop:
         self.t0 = self.t_rate = time.time()  # start of this process's training; of the current rate count
         self.frames_done = 0
         self.bar = None  # the progress bar (rank 0, when asked for)
-        self.teacher = FollowTeacher(tc.vfac_teacher, data.skeleton, dist.device) if tc.vfac_teacher else None
+        self.teacher = teacher
+        if teacher is not None:
+            teacher.attach(data.skeleton, dist.device)
 
     def checkpoint(self) -> dict:
         """Everything a checkpoint holds: weights, optimiser, config, skeleton, progress,
