@@ -276,6 +276,25 @@ def test_cli_synthesize_and_demo(tiny_cyprus, tmp_path):
         assert (demo / name).is_file() and str(demo / name) in p.stdout
 
 
+def test_cli_synthesize_builds_the_network_once(tiny_cyprus, tmp_path, monkeypatch, capsys):
+    """The command loads the checkpoint for its output checks and hands that model to
+    ``synthesize``, which uses it as it is: one network built per call."""
+    import keydance.checkpoint
+    from keydance.cli.app import main
+    from keydance.synthesis.pipeline import LoadedModel, load_model
+
+    built = []
+    real = keydance.checkpoint.build_model
+    monkeypatch.setattr(keydance.checkpoint, "build_model", lambda ck: built.append(1) or real(ck))
+    out = tmp_path / "once.npz"
+    code = main(["synthesize", "--checkpoint", str(tiny_cyprus), "--keyframes", f"{CLIP}@100", f"{CLIP}@110",
+                 "--lengths", "10", "--out", str(out), "--no-follow"])
+    assert code in (0, None) and out.is_file()
+    assert len(built) == 1
+    model = load_model(str(tiny_cyprus))
+    assert load_model(model) is model and isinstance(model, LoadedModel)
+
+
 def test_demo_without_a_model(monkeypatch, tmp_path):
     from keydance import demo
 

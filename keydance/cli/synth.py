@@ -53,8 +53,8 @@ def _synthesize(args) -> None:
     part_factors = parse_part_values(args.part_factors, "--part-factors") if args.part_factors else None
     if args.variants < 1:
         raise KeydanceError(f"--variants must be at least 1, got {args.variants}")
-    _, skel, ck = load_model(args.checkpoint)
-    outs = [check_output(variant_path(args.out, k), skel, inputs) for k in range(args.variants)]
+    model = load_model(args.checkpoint)  # built once: synthesize takes it as it is
+    outs = [check_output(variant_path(args.out, k), model.skeleton, inputs) for k in range(args.variants)]
     for flag, suffix in (("gif", ".gif"), ("mp4", ".mp4"), ("html", ".html")):
         value = getattr(args, flag)
         if value and Path(value).suffix.lower() != suffix:
@@ -66,8 +66,8 @@ def _synthesize(args) -> None:
             raise KeydanceError("--mp4 needs the imageio-ffmpeg package (pip install imageio-ffmpeg) or an ffmpeg "
                                 "program on PATH; use --gif instead", args.mp4)
     with _warnings_to_stderr():
-        result = synthesize(ck, keys, args.lengths, trajectory=args.trajectory, velocity_scale=args.velocity_scale,
-                            part_scale=part_scale, velocity_curve=args.velocity_curve, part_factors=part_factors,
+        result = synthesize(model, keys, args.lengths, trajectory=args.trajectory,
+                            velocity_scale=args.velocity_scale, part_scale=part_scale, velocity_curve=args.velocity_curve, part_factors=part_factors,
                             foot_lock=args.foot_lock, variants=args.variants, seed=args.seed, device=args.device,
                             follow=not args.no_follow)
     for k, out in enumerate(outs):

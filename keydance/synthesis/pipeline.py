@@ -22,6 +22,7 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -116,13 +117,24 @@ class Synthesis:
 
 # ----------------------------------------------------------------------------- the steps
 
-def load_model(checkpoint) -> tuple[object, Skeleton, dict]:
-    """(net, skeleton, checkpoint dict) from a path or an already loaded checkpoint dict."""
+class LoadedModel(NamedTuple):
+    """A checkpoint's network, built once: what ``synthesize`` takes to skip loading it again."""
+
+    net: object  # the family's network, in eval mode
+    skeleton: Skeleton
+    checkpoint: dict  # the loaded checkpoint (its data statistics pick the default controls)
+
+
+def load_model(checkpoint) -> LoadedModel:
+    """(net, skeleton, checkpoint dict) from a path or an already loaded checkpoint dict; a
+    ``LoadedModel`` is returned as it is (its network is not built again)."""
+    if isinstance(checkpoint, LoadedModel):
+        return checkpoint
     from keydance.checkpoint import build_model, load_checkpoint
 
     ck = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint)
     net, _, skeleton = build_model(ck)
-    return net, skeleton, ck
+    return LoadedModel(net, skeleton, ck)
 
 
 def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajectory: str | None = None,
@@ -133,7 +145,8 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
                factor_fraction: float = controls.VARIANT_FACTOR_FRACTION, follow: bool = True) -> Synthesis:
     """Generate a dance through ``keyframes``.
 
-    checkpoint: a .pt path or a loaded checkpoint dict.
+    checkpoint: a .pt path, a loaded checkpoint dict, or a ``LoadedModel`` (``load_model``'s:
+        its network is used as it is, so a caller that loaded it builds it once).
     keyframes: K >= 2 of: (J, 3) global cm poses in the checkpoint skeleton's joint order,
         (Motion, frame) or (path, frame) pairs, or "CLIP@FRAME" strings.
     lengths: K-1 frame counts between consecutive keyframes, 5..400 each.
@@ -154,10 +167,7 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     Controls outside the training data's range issue ``controls.ControlWarning`` (also listed
     in ``Synthesis.warnings``); bad input raises ``KeydanceError``.
     """
-    if isinstance(variants, bool) or not isinstance(variants, (int, np.integer)) or variants < 1:
-        raise KeydanceError(f"variants must be a whole number of at least 1, got {variants!r}")
-    if variants > MAX_VARIANTS:
-        raise KeydanceError(f"variants {variants} is more than {MAX_VARIANTS}; generate in several calls")
+    _check_variants(variants)
     net, skel, ck = load_model(checkpoint)
     net.to(device)
     keys = normalise_keyframes(keyframes, skel)
@@ -178,10 +188,8 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     messages = controls.check_ranges(path, factors, stats)
 
     rng = np.random.default_rng(seed)
-    plans = [(path, factors)]
-    for _ in range(variants - 1):
-        plans.append(controls.perturb(path, factors, key_frames, key_facing, rng, lateral_cm, factor_fraction))
-
+    plans = [(path, factors)] + [controls.perturb(path, factors, key_frames, key_facing, rng, lateral_cm,
+                                                  factor_fraction) for _ in range(variants - 1)]
     raw = _generate(net, skel, keys, key_frames, plans, device, follow)
     rig, reference = rig_from_keyframes(keys, skel, key_frames, fps)
     candidates = [_post_process(raw_c, traj, fac, key_frames, skel, rig, reference, foot_lock, fps)
@@ -190,6 +198,13 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     return Synthesis(candidates=candidates, key_frames=key_frames, keyframes=keys, lengths=lengths, skeleton=skel,
                      fps=float(fps), trajectory_spec=spec, warnings=messages, keyframe_error=key_err,
                      variant_spread=_variant_spread(candidates))
+
+
+def _check_variants(variants) -> None:
+    if isinstance(variants, bool) or not isinstance(variants, (int, np.integer)) or variants < 1:
+        raise KeydanceError(f"variants must be a whole number of at least 1, got {variants!r}")
+    if variants > MAX_VARIANTS:
+        raise KeydanceError(f"variants {variants} is more than {MAX_VARIANTS}; generate in several calls")
 
 
 def _target_factors(clip_factors: np.ndarray | None, stats: Mapping, T: int,
