@@ -128,12 +128,6 @@ def test_train_then_inbetween(cache, tmp_path):
     assert (run / "checkpoint-best.pt").is_file()
     again = subprocess.run(r.args, capture_output=True, text=True, env=env, timeout=120)
     assert again.returncode == 2 and "--resume" in again.stderr and "Traceback" not in again.stderr
-    typo = tmp_path / "typo.json"  # a train.trainable name that is no part of RMI's network
-    typo.write_text(json.dumps(dict(TINY, train=dict(TINY["train"], trainable=["lstmm"]))))
-    bad = subprocess.run([sys.executable, "-m", "keydance", "train", "--method", "rmi", "--data", str(cache),
-                          "--out", str(tmp_path / "typo-run"), "--max-steps", "1", "--config", str(typo),
-                          "--quiet", "--threads", "1"], capture_output=True, text=True, env=env, timeout=120)
-    assert bad.returncode == 2 and "lstmm" in bad.stderr and str(typo) in bad.stderr, bad.stderr[-2000:]
 
     clip, k1, N = MELODY / "DANCE_C_4", 30, 12
     req = tmp_path / "req.jsonl"

@@ -289,26 +289,3 @@ def test_velocity_factors_of_prediction_are_differentiable():
     grads = [p.grad for p in net.state_decoder.parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
     assert any(g.abs().sum() > 0 for g in grads)
-
-
-@needs_data
-def test_tempo_augmentation_resamples_the_clip():
-    from conftest import CYPRUS_23
-
-    from keydance.data.augment import retime_features
-    from keydance.features import motion_features, positions_from_features
-    from keydance.io import load_motion
-
-    m = load_motion(CYPRUS_23 / "Sophie_Sad.bvh")
-    sk = m.skeleton
-    f = motion_features(m, sk)
-    fast, slow = retime_features(f, sk, 1.25), retime_features(f, sk, 0.8)
-    assert fast.num_frames == len(np.arange(0, f.num_frames - 1 + 1e-9, 1.25))
-    assert slow.num_frames > f.num_frames > fast.num_frames
-    # Frame 4 of the fast copy is frame 5 of the clip; speeds scale with the tempo.
-    pos = lambda g: positions_from_features(g.root_position, g.facing_angle, g.local_positions, sk.root_index)  # noqa: E731
-    np.testing.assert_allclose(pos(fast)[4], pos(f)[5], atol=1e-6)
-    ratio = fast.velocity_factors[1:].mean() / f.velocity_factors[1:].mean()
-    assert 1.1 < ratio < 1.3
-    with pytest.raises(Exception, match="tempo"):
-        retime_features(f, sk, 0.0)

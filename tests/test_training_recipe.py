@@ -420,21 +420,11 @@ def test_control_augmentation_scales_the_factors_of_the_chosen_windows():
     assert out["local"] is batch["local"] and np.array_equal(batch["vfac"], vfac)  # input untouched
     with pytest.raises(KeydanceError, match="vfac_aug"):
         scale_factor_controls(batch, rng, 0.0, (1.0, 1.5))
-    limbs = scale_factor_controls(batch, np.random.default_rng(1), 0.25, (1.2, 1.6), limbs_only=True)
-    assert np.array_equal(limbs["gt_weight"], out["gt_weight"])  # the same windows, the same scales
-    assert np.array_equal(limbs["vfac"][..., 0], vfac[..., 0])  # the trunk's request stays as recorded
-    assert np.array_equal(limbs["vfac"][..., 1:], out["vfac"][..., 1:])
     assert "arrival_weight" not in out
     arrive = scale_factor_controls(batch, np.random.default_rng(1), 0.25, (1.2, 1.6), arrival=5.0)
     assert np.array_equal(arrive["arrival_weight"], np.where(chosen, 5.0, 0.0))
     with pytest.raises(KeydanceError, match="vfac_aug_arrival"):
         scale_factor_controls(batch, rng, 0.25, (1.2, 1.6), arrival=-1.0)
-    assert "vfac_weight" not in out  # weight 1: no key, the plain L_vfac
-    heavy = scale_factor_controls(batch, np.random.default_rng(1), 0.25, (1.2, 1.6), vfac_weight=4.0)
-    assert np.array_equal(heavy["vfac_weight"], np.where(chosen, 4.0, 1.0))
-    assert np.array_equal(heavy["vfac"], out["vfac"])  # the same windows and scales
-    with pytest.raises(KeydanceError, match="vfac_aug_weight must be above 0"):
-        scale_factor_controls(batch, rng, 0.25, (1.2, 1.6), vfac_weight=0.0)
 
 
 def test_arrival_weight_needs_control_augmentation(tmp_path):
@@ -449,14 +439,11 @@ def test_arrival_weight_needs_control_augmentation(tmp_path):
 
 
 @pytest.mark.parametrize("train, match", [
-    ({"vfac_aug_limbs": True}, "vfac_aug_limbs .*needs train.vfac_aug"),
     ({"vfac_aug": 1.5}, "vfac_aug must be in"),
     ({"vfac_aug": 0.25, "vfac_aug_scale": [1.6, 1.2]}, "vfac_aug_scale a range"),
     ({"vfac_aug": 0.25, "vfac_aug_scale": [0.0, 1.2]}, "vfac_aug_scale a range"),
     ({"vfac_aug": 0.25, "vfac_aug_arrival": -1.0}, "vfac_aug_arrival must be at least 0"),
     ({"vfac_teacher": "t.pt"}, "vfac_teacher qualifies .*needs train.vfac_aug"),
-    ({"vfac_aug_weight": 4.0}, "vfac_aug_weight qualifies .*needs train.vfac_aug"),
-    ({"vfac_aug": 0.25, "vfac_aug_weight": -1.0}, "vfac_aug_weight must be above 0"),
 ])
 def test_bad_control_augmentation_is_refused_at_start_up(tmp_path, train, match):
     """Refused by build_config, naming the config file, not at the first training step."""
@@ -478,7 +465,7 @@ def test_bad_control_augmentation_is_refused_at_start_up(tmp_path, train, match)
     ({"train": {"lr_schedule": 2}}, r"train.lr_schedule must be a string"),
     ({"train": {"vfac_aug_scale": [1.2]}}, r"train.vfac_aug_scale must be a list of 2 values"),
     ({"train": {"vfac_aug_scale": 1.2}}, r"train.vfac_aug_scale must be a list, not 1.2"),
-    ({"train": {"tempo": [1.25, "x"]}}, r"train.tempo\[1\] must be a number, not 'x'"),
+    ({"train": {"val_lengths": [10, "x"]}}, r"train.val_lengths\[1\] must be a whole number, not 'x'"),
     ({"model": {"enc_hidden": [256, 128.5]}}, r"model.enc_hidden\[1\] must be a whole number"),
     ({"train": {"nope": 1}}, r"unknown config key train.nope"),
     ({"source": "other.json"}, r"unknown config key source"),  # where a config came from is not a setting
@@ -498,12 +485,12 @@ def test_config_values_are_taken_as_their_fields_types(tmp_path):
     """A whole number where a float is expected is that float, a list where a tuple is that tuple;
     a config read back from a checkpoint (``to_dict``) is the same config."""
     p = tmp_path / "c.json"
-    p.write_text(json.dumps({"train": {"lr": 1, "vfac_aug": 0.25, "vfac_aug_scale": [1, 2], "tempo": [1.25]},
+    p.write_text(json.dumps({"train": {"lr": 1, "vfac_aug": 0.25, "vfac_aug_scale": [1, 2], "val_lengths": [10, 20]},
                              "model": {"enc_hidden": [64, 32]}}))
     cfg = build_config("cpu", str(p))
     assert cfg.train.lr == 1.0 and isinstance(cfg.train.lr, float)
     assert cfg.train.vfac_aug_scale == (1.0, 2.0) and all(isinstance(x, float) for x in cfg.train.vfac_aug_scale)
-    assert cfg.train.tempo == (1.25,) and cfg.model.enc_hidden == (64, 32)
+    assert cfg.train.val_lengths == (10, 20) and cfg.model.enc_hidden == (64, 32)
     assert type(cfg).from_dict(cfg.to_dict()) == cfg
     assert cfg.source == str(p) and "source" not in cfg.to_dict()  # kept for errors, not saved with the run
 
@@ -553,26 +540,6 @@ def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():
     assert float(f0["rec"]) == pytest.approx(float(a["rec"]), rel=1e-6)
 
 
-def test_control_augmented_windows_l_vfac_can_weigh_more():
-    """vfac_weight scales each window's L_vfac: all 1 is the plain term; a window weighted k
-    adds k times its own error, and the other terms do not change."""
-    skel, net = _small_net()
-    batch = _random_batch(skel, 4, 9)
-    pred = net(batch)
-    cfg = build_config("cpu").loss
-    plain = compute_losses(pred, batch, net, cfg, batch["bones"])
-    ones = compute_losses(pred, dict(batch, vfac_weight=torch.ones(4)), net, cfg, batch["bones"])
-    assert float(ones["vfac"]) == pytest.approx(float(plain["vfac"]), rel=1e-6)
-    per_window = (((pred["vfac"] - batch["vfac"][:, 1:]) / (cfg.vfac_unit or cfg.length_unit_cm)) ** 2).sum(-1).mean(-1)
-    w = torch.tensor([1.0, 4.0, 1.0, 1.0])
-    heavy = compute_losses(pred, dict(batch, vfac_weight=w), net, cfg, batch["bones"])
-    assert float(heavy["vfac"]) == pytest.approx(float((per_window * w).mean()), rel=1e-5)
-    assert float(heavy["vfac"]) > float(plain["vfac"])
-    assert all(float(heavy[k]) == pytest.approx(float(plain[k]), rel=1e-6) for k in ("rec", "con", "root", "key"))
-    assert float(heavy["total"] - plain["total"]) == pytest.approx(
-        cfg.w_vfac * float(heavy["vfac"] - plain["vfac"]), rel=1e-3)
-
-
 def trained_and_resumed_exactly(config, data, tmp_path) -> dict:
     """Train ``config`` 4 steps in one run (tmp_path/a) and 2 + 2 with --resume (tmp_path/b);
     assert both end on the same weights; return the first run's last checkpoint."""
@@ -598,38 +565,6 @@ def test_control_augmented_training_runs_and_resumes_exactly(cache5, tmp_path, t
                    "--data", cache5, "--out", plain, "--max-steps", "4").returncode == 0
     c = load_checkpoint(plain / "checkpoint-last.pt")
     assert any(not torch.equal(a["model"][k], c["model"][k]) for k in a["model"])  # the augmentation did something
-
-
-@needs_data
-def test_a_fine_tune_of_one_part_moves_that_part_only_and_resumes_exactly(cache5, tmp_path, tiny_config_path):
-    """train.trainable: from --init-from weights, only the named modules' weights change (the
-    normalisation statistics and every other weight are the start's, bit for bit), and the run
-    resumes exactly."""
-    base = ("train", "--preset", "cpu", "--config", tiny_config_path, "--quiet", "--threads", "1", "--data", cache5)
-    assert run_cli(*base, "--out", tmp_path / "start", "--max-steps", "2").returncode == 0
-    start_path = tmp_path / "start" / "checkpoint-last.pt"
-    cfg = dict(TINY, train=dict(TINY["train"], trainable=["velocity_factor_controller"], init_from=str(start_path),
-                                lr=3e-3))
-    p = tmp_path / "part.json"
-    p.write_text(json.dumps(cfg))
-    a = trained_and_resumed_exactly(p, cache5, tmp_path)
-    start = load_checkpoint(start_path)
-    changed = {k for k in start["model"] if not torch.equal(start["model"][k], a["model"][k])}
-    assert changed and all(k.startswith("velocity_factor_controller.") for k in changed), sorted(changed)[:5]
-    # the optimiser holds the trainable weights only
-    n_trainable = sum(1 for k in start["model"] if k.startswith("velocity_factor_controller.")
-                      and start["model"][k].dtype.is_floating_point and not k.endswith(("_mean", "_std")))
-    assert len(a["optimizer"]["state"]) == n_trainable
-
-
-def test_a_trainable_name_that_is_no_part_of_the_network_is_refused(cache5, tmp_path):
-    p = tmp_path / "typo.json"
-    p.write_text(json.dumps(dict(TINY, train=dict(TINY["train"], trainable=["velocity_factor_controler"]))))
-    r = run_cli("train", "--preset", "cpu", "--config", p, "--quiet", "--threads", "1", "--data", cache5,
-                "--out", tmp_path / "run", "--max-steps", "1")
-    assert r.returncode == 2 and "velocity_factor_controler" in r.stderr, r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1 and "velocity_factor_controller" in r.stderr
-    assert "typo.json" in r.stderr, r.stderr  # the file the name came from
 
 
 @needs_data
@@ -671,8 +606,7 @@ def test_fast_limb_training_runs_resumes_exactly_and_differs(cache5, tmp_path, t
     assert any(not torch.equal(a["model"][k], c["model"][k]) for k in a["model"])
 
 
-@pytest.mark.parametrize("train", [dict(fast_share=1.5), dict(fast_share=0.5, fast_top=0.0),
-                                   dict(fast_share=0.5, fast_parts="arms")])
+@pytest.mark.parametrize("train", [dict(fast_share=1.5), dict(fast_share=0.5, fast_top=0.0)])
 def test_bad_fast_limb_settings_are_refused_naming_the_file(tmp_path, train):
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"train": train}))

@@ -1,5 +1,5 @@
-"""Augmented training data: the left/right mirror image and other tempos of a clip, and windows
-whose velocity-factor control asks for faster body parts than they move."""
+"""Augmented training data: the left/right mirror image of a clip, and windows whose
+velocity-factor control asks for faster body parts than they move."""
 
 from __future__ import annotations
 
@@ -8,19 +8,6 @@ import numpy as np
 from keydance.errors import KeydanceError
 from keydance.features import Features, compute_features, positions_from_features
 from keydance.skeleton import Skeleton
-
-
-def retime_features(f: Features, skeleton: Skeleton, speed: float) -> Features:
-    """The clip played ``speed`` times as fast (tempo augmentation): global positions resampled
-    by linear interpolation at frame times 0, speed, 2 speed, ..., features recomputed (so
-    velocities and velocity factors scale with the tempo)."""
-    if not speed > 0:
-        raise KeydanceError(f"train.tempo values must be positive, got {speed}")
-    pos = positions_from_features(f.root_position, f.facing_angle, f.local_positions, skeleton.root_index)
-    t = np.arange(0.0, f.num_frames - 1 + 1e-9, speed)
-    i0 = np.minimum(np.floor(t).astype(int), f.num_frames - 2)
-    a = (t - i0)[:, None, None]
-    return compute_features((1 - a) * pos[i0] + a * pos[i0 + 1], skeleton)
 
 
 def mirror_features(f: Features, skeleton: Skeleton) -> Features:
@@ -32,14 +19,12 @@ def mirror_features(f: Features, skeleton: Skeleton) -> Features:
     return Features(**{k: v.astype(np.float32) for k, v in m.as_dict().items()})
 
 
-def check_control_augmentation(share: float, scales, arrival: float = 0.0, limbs_only: bool = False,
-                               source=None, teacher: str = "", vfac_weight: float = 1.0) -> None:
+def check_control_augmentation(share: float, scales, arrival: float = 0.0, source=None, teacher: str = "") -> None:
     """Refuse control-augmentation settings ``scale_factor_controls`` cannot use: ``share`` 0
-    is off, and then the limbs, arrival, teacher and L_vfac weight settings, which only qualify
-    the augmented windows, have nothing to act on. ``source`` (the config file) is named in the error."""
+    is off, and then the arrival and teacher settings, which only qualify the augmented windows,
+    have nothing to act on. ``source`` (the config file) is named in the error."""
     if share == 0:
-        for name, on in (("vfac_aug_limbs", limbs_only), ("vfac_aug_arrival", arrival),
-                         ("vfac_teacher", teacher), ("vfac_aug_weight", vfac_weight != 1.0)):
+        for name, on in (("vfac_aug_arrival", arrival), ("vfac_teacher", teacher)):
             if on:
                 raise KeydanceError(f"train.{name} qualifies the control-augmented windows, "
                                     "so it needs train.vfac_aug above 0", source)
@@ -53,39 +38,30 @@ def check_control_augmentation(share: float, scales, arrival: float = 0.0, limbs
                             f"positive scales, got {share} and {scales}", source)
     if not arrival >= 0.0:
         raise KeydanceError(f"train.vfac_aug_arrival must be at least 0, got {arrival}", source)
-    if not vfac_weight > 0.0:
-        raise KeydanceError(f"train.vfac_aug_weight must be above 0, got {vfac_weight}", source)
 
 
 def scale_factor_controls(batch: dict[str, np.ndarray], rng: np.random.Generator, share: float,
-                          scales: tuple[float, float], limbs_only: bool = False,
-                          arrival: float = 0.0, vfac_weight: float = 1.0) -> dict[str, np.ndarray]:
+                          scales: tuple[float, float], arrival: float = 0.0) -> dict[str, np.ndarray]:
     """Control augmentation: about ``share`` of the windows of a batch get their velocity-factor
     control (frames 1..N; the keyframe's own factor at frame 0 stays) multiplied by a scale drawn
-    uniformly from ``scales``; with ``limbs_only`` the four limbs' factors only, the trunk's
-    (mostly the root path's own travel, which stays) left as recorded. No recorded motion moves
+    uniformly from ``scales``. No recorded motion moves
     that way on the same root path, so those windows keep only the losses that need no
     ground-truth in-between poses (L_key, unless the run is no_key_loss; the root path;
     consistency; L_vfac against the scaled control): ``gt_weight`` is 0 for them and 1 for the
     others, read by ``keydance.training.losses.compute_losses``. Their last frame is the keyframe k2, a given pose:
     ``arrival`` > 0 keeps its pose and contact reconstruction, weighted as that many recorded
-    frames (``arrival_weight``: ``arrival`` for the chosen windows, 0 for the others).
-    ``vfac_weight`` != 1 weighs the chosen windows' L_vfac that many times a recorded window's
-    (``vfac_weight``: ``vfac_weight`` for the chosen windows, 1 for the others)."""
+    frames (``arrival_weight``: ``arrival`` for the chosen windows, 0 for the others)."""
     if share == 0:
         raise KeydanceError("train.vfac_aug is 0: no window to augment")
-    check_control_augmentation(share, scales, arrival, vfac_weight=vfac_weight)
+    check_control_augmentation(share, scales, arrival)
     lo, hi = scales
     n = batch["vfac"].shape[0]
     chosen = rng.random(n) < share
     scale = np.where(chosen, rng.uniform(lo, hi, n), 1.0).astype(batch["vfac"].dtype)
     out = dict(batch)
     out["vfac"] = batch["vfac"].copy()
-    parts = slice(1, None) if limbs_only else slice(None)  # part 0 is the trunk (skeleton.PART_NAMES)
-    out["vfac"][:, 1:, parts] *= scale[:, None, None]
+    out["vfac"][:, 1:] *= scale[:, None, None]
     out["gt_weight"] = (~chosen).astype(np.float32)
     if arrival:
         out["arrival_weight"] = np.where(chosen, arrival, 0.0).astype(np.float32)
-    if vfac_weight != 1.0:
-        out["vfac_weight"] = np.where(chosen, vfac_weight, 1.0).astype(np.float32)
     return out

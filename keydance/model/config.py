@@ -17,7 +17,6 @@ from pathlib import Path
 
 from keydance.data.augment import check_control_augmentation
 from keydance.errors import KeydanceError
-from keydance.skeleton import PART_GROUPS
 
 ABLATIONS = ("one_lstm", "condition_fc", "one_decoder", "no_vfac", "no_key_loss")
 
@@ -90,37 +89,26 @@ class TrainConfig:
     ss_decay: float = 0.9  # scheduled sampling: beta = ss_decay ** epoch
     ss_min: float = 0.0
     mirror: bool = True
-    tempo: tuple[float, ...] = ()  # extra copies of every training clip played this much faster
     # Control augmentation (keydance.data.augment.scale_factor_controls): this share of every
     # batch asks for its velocity factors times a scale drawn from vfac_aug_scale, trained on
     # the losses that need no ground-truth in-between poses. 0 = off (the paper's training).
     vfac_aug: float = 0.0
     vfac_aug_scale: tuple[float, float] = (1.0, 1.6)
-    vfac_aug_limbs: bool = False  # scale the four limbs' factors only, the trunk's left as recorded
     # The control-augmented windows' last frame is the keyframe k2, a given pose: its pose and
     # contact reconstruction stays, weighted as this many recorded frames (0 = dropped with the
     # in-between frames). Under no_key_loss nothing else pulls those windows towards k2.
     vfac_aug_arrival: float = 0.0
-    # The control-augmented windows' L_vfac, the one term that asks them to meet the scaled
-    # request, weighted this many times a recorded window's (1 = the same weight). It gives the
-    # request more pull without dropping the pose terms of more windows, as a larger share would.
-    vfac_aug_weight: float = 1.0
     # A checkpoint whose network, followed by the following step, gives the control-augmented
     # windows pose targets that meet their scaled request (keydance.training.distil), so they keep their
     # whole L_rec (vfac_aug_arrival then weighs their keyframe k2 as that many frames more);
     # "" = none (the windows drop their pose terms).
     vfac_teacher: str = ""
     # Fast-limb windows: this share of every batch is drawn from the fast_top share of the
-    # training windows whose fast_parts ("limbs": the four together; "trunk") move fastest for
-    # their root's travel (keydance.data.windows.part_ratios): recorded motion, so nothing is
-    # dropped from the loss. 0 = off (the paper's uniform draw).
+    # training windows whose four limbs move fastest for their root's travel
+    # (keydance.data.windows.part_ratios): recorded motion, so nothing is dropped from the loss.
+    # 0 = off (the paper's uniform draw).
     fast_share: float = 0.0
     fast_top: float = 0.2
-    fast_parts: str = "limbs"
-    # The network's parts that train (names of its top-level modules, e.g.
-    # "velocity_factor_controller"); every other weight stays as the run started (a fine-tune
-    # of one pathway; keydance.training.state.freeze_except). () = all of them (the paper's training).
-    trainable: tuple[str, ...] = ()
     val_lengths: tuple[int, ...] = (10, 30, 50)
     val_stride: int = 25
     val_max_windows: int = 256
@@ -158,7 +146,7 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     ablation: str | None = None
     #: the config file the overrides came from, for errors that can only be found later (a
-    #: ``train.trainable`` name is checked once the network is built)
+    #: teacher passed to training is checked against ``train.vfac_teacher``)
     source: str | None = field(default=None, compare=False, repr=False, metadata=NOT_A_SETTING)
 
     def to_dict(self) -> dict:
@@ -288,12 +276,9 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
     if seed is not None:
         cfg.train.seed = seed
     tc = cfg.train
-    check_control_augmentation(tc.vfac_aug, tc.vfac_aug_scale, tc.vfac_aug_arrival, tc.vfac_aug_limbs, config_file,
-                               teacher=tc.vfac_teacher, vfac_weight=tc.vfac_aug_weight)
+    check_control_augmentation(tc.vfac_aug, tc.vfac_aug_scale, tc.vfac_aug_arrival, config_file,
+                               teacher=tc.vfac_teacher)
     if not 0.0 <= tc.fast_share <= 1.0 or not 0.0 < tc.fast_top <= 1.0:
         raise KeydanceError(f"train.fast_share must be in 0..1 and train.fast_top in (0, 1], not {tc.fast_share} "
                             f"and {tc.fast_top}", config_file)
-    if tc.fast_parts not in PART_GROUPS:
-        raise KeydanceError(f"train.fast_parts must be one of {', '.join(PART_GROUPS)}, not {tc.fast_parts!r}",
-                            config_file)
     return cfg

@@ -33,7 +33,7 @@ def resolve_data(paths: list[str], run_dir: Path, skeleton: str | None = None) -
 class TrainingData:
     index: dict  # the cache's index.json
     skeleton: Skeleton
-    train_clips: list  # with the tempo copies
+    train_clips: list
     val_clips: list  # the 'val' split's, never 'test'
     sampler: WindowSampler
 
@@ -51,7 +51,7 @@ class TrainingData:
 
 def load_training_data(tc, data: list[str], run: Path, skeleton: str | None, dist: Distributed) -> TrainingData:
     """The prepared cache (rank 0 prepares it; the others are told where), split into training
-    clips (with their tempo copies) and validation clips, and the training window sampler."""
+    clips and validation clips, and the training window sampler."""
     if dist.ddp:
         import torch.distributed as tdist
 
@@ -70,13 +70,6 @@ def load_training_data(tc, data: list[str], run: Path, skeleton: str | None, dis
         log.warning("the data has no validation clips (prepare --val-fraction); training without validation")
     if not train_clips:
         raise KeydanceError("no training clips in the data", cache)
-    if tc.tempo:
-        from dataclasses import replace
-
-        from keydance.data.augment import retime_features
-
-        train_clips = train_clips + [replace(c, name=f"{c.name}@x{s:g}", features=retime_features(c.features, skel, s))
-                                     for s in tc.tempo for c in train_clips]
     sampler = WindowSampler(train_clips, skel, mirror=tc.mirror)
     if sampler.lengths.max() < tc.min_len_start + 2:
         raise KeydanceError("every training clip is shorter than the shortest transition", cache)

@@ -205,11 +205,10 @@ class TrainingLoop:
         arrays = self.data.sampler.sample(rng, tc.batch_size, length)
         n_fast = round(tc.fast_share * tc.batch_size)
         if n_fast:
-            fast = self.data.sampler.sample_fast(rng, n_fast, length, tc.fast_top, tc.fast_parts)
+            fast = self.data.sampler.sample_fast(rng, n_fast, length, tc.fast_top)
             arrays = {k: np.concatenate([fast[k], v[n_fast:]]) for k, v in arrays.items()}
         if tc.vfac_aug:
-            arrays = scale_factor_controls(arrays, rng, tc.vfac_aug, tuple(tc.vfac_aug_scale), tc.vfac_aug_limbs,
-                                           tc.vfac_aug_arrival, tc.vfac_aug_weight)
+            arrays = scale_factor_controls(arrays, rng, tc.vfac_aug, tuple(tc.vfac_aug_scale), tc.vfac_aug_arrival)
             if self.teacher is not None:
                 arrays = self.teacher(arrays, arrays["gt_weight"] == 0)
         batch = to_torch(arrays, dev)

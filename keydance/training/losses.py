@@ -91,10 +91,7 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
     if cfg.key_unit:
         key = key * (u / cfg.key_unit) ** 2
     # --- velocity factors of the predicted motion against the given ones ---
-    vfac = (((pred["vfac"] - batch["vfac"][:, 1:]) / (cfg.vfac_unit or u)) ** 2).sum(-1).mean(-1)  # (B,)
-    if "vfac_weight" in batch:  # control-augmented windows weighed more (scale_factor_controls)
-        vfac = vfac * batch["vfac_weight"]
-    vfac = vfac.mean()
+    vfac = (((pred["vfac"] - batch["vfac"][:, 1:]) / (cfg.vfac_unit or u)) ** 2).sum(-1).mean()
     total = cfg.w_rec * rec + cfg.w_con * con + cfg.w_root * root + cfg.w_vfac * vfac
     if use_key:
         total = total + cfg.w_key * key

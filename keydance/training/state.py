@@ -54,7 +54,6 @@ def build_network(family: ModelFamily, cfg, data: TrainingData, ck: dict | None,
                              None if window is None else window // 2)
         net.set_stats(stats)
         net.to(dist.device)
-    freeze_except(net, cfg.train.trainable, cfg.source)  # before DDP, which then leaves the frozen weights out
     if cfg.train.compile:
         from keydance.model.compiled import compile_per_frame
 
@@ -64,21 +63,6 @@ def build_network(family: ModelFamily, cfg, data: TrainingData, ck: dict | None,
     from torch.nn.parallel import DistributedDataParallel
 
     return net, DistributedDataParallel(net, device_ids=[dist.device.index] if dist.device.type == "cuda" else None)
-
-
-def freeze_except(net: torch.nn.Module, trainable: tuple[str, ...], source: str | None = None) -> None:
-    """Leave only the top-level modules named in ``trainable`` to train (all when it is empty).
-    A name that is not one of the network's modules with weights is refused, naming ``source``
-    (the config file it came from), so that a typo cannot freeze the whole network."""
-    if not trainable:
-        return
-    modules = {name for name, m in net.named_children() if any(True for _ in m.parameters())}
-    unknown = [name for name in trainable if name not in modules]
-    if unknown:
-        raise KeydanceError(f"train.trainable: {', '.join(map(repr, unknown))} is not a part of this network "
-                            f"with weights; choose from {', '.join(sorted(modules))}", source)
-    for name, p in net.named_parameters():
-        p.requires_grad_(name.split(".", 1)[0] in trainable)
 
 
 @dataclass
