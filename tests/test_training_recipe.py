@@ -613,3 +613,25 @@ def test_bad_fast_limb_settings_are_refused_naming_the_file(tmp_path, train):
     with pytest.raises(KeydanceError, match="fast_share|fast_parts") as err:
         build_config("cpu", str(p))
     assert str(p) in str(err.value)
+
+
+def test_a_saved_config_with_retired_settings_loads_but_does_not_resume(tmp_path):
+    """Checkpoints saved before a setting was retired (``config.RETIRED``) still load; a run that
+    had one on is not resumed (it would not continue exactly)."""
+    from keydance.checkpoint import save_checkpoint
+    from keydance.features import FEATURE_VERSION
+    from keydance.model.config import RunConfig, retired_settings
+    from keydance.training.distributed import Distributed
+    from keydance.training.runs import open_run
+
+    d = build_config("cpu").to_dict()
+    d["train"].update(tempo=[], trainable=[], vfac_aug_limbs=False, vfac_aug_weight=1.0, fast_parts="limbs")
+    assert RunConfig.from_dict(d) == build_config("cpu") and retired_settings(d) == []
+    d["train"]["tempo"] = [1.25]
+    assert retired_settings(d) == ["train.tempo"] and RunConfig.from_dict(d) == build_config("cpu")
+    run = tmp_path / "run"
+    run.mkdir()
+    save_checkpoint({"model": {}, "config": d, "skeleton": {}, "feature_version": FEATURE_VERSION},
+                    run / "checkpoint-last.pt")
+    with pytest.raises(KeydanceError, match="trained with train.tempo"):
+        open_run(str(run), True, Distributed(1, 0, torch.device("cpu")))

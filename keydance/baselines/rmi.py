@@ -25,6 +25,7 @@ from torch import nn
 from keydance.errors import KeydanceError
 from keydance.synthesis.inference import model_predict_fn
 from keydance.model.config import NOT_A_SETTING, TrainConfig, apply_overrides, read_overrides, settings_dict
+from keydance.model.config import without_retired
 from keydance.model.config import preset as _main_preset
 from keydance.model.layers import POSE_STATS, CanonicalNet, mlp, scheduled_sampling
 from keydance.model.layout import rmi_out
@@ -83,7 +84,7 @@ class RMIConfig:
         if d.get("kind", KIND) != KIND:
             raise KeydanceError(f"not an RMI config (kind {d.get('kind')!r})")
         cfg = cls()
-        apply_overrides(cfg, d)
+        apply_overrides(cfg, without_retired(d))
         return cfg
 
 

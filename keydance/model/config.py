@@ -123,6 +123,33 @@ class TrainConfig:
     init_from: str = ""
 
 
+#: Settings this keydance no longer has, with the value that meant "off". A saved config (a
+#: checkpoint's) may still carry them: ``from_dict`` drops them, and ``retired_settings`` names
+#: those a run had on (such a run cannot be resumed exactly).
+RETIRED = {"train": {"tempo": (), "vfac_aug_limbs": False, "vfac_aug_weight": 1.0, "fast_parts": "limbs",
+                     "trainable": ()}}
+
+
+def retired_settings(d: dict) -> list[str]:
+    """The retired settings (``RETIRED``) that a saved config dict has on."""
+    on = []
+    for section, off in RETIRED.items():
+        for key, default in off.items():
+            value = (d.get(section) or {}).get(key, default)
+            if (tuple(value) if isinstance(value, (list, tuple)) else value) != default:
+                on.append(f"{section}.{key}")
+    return on
+
+
+def without_retired(d: dict) -> dict:
+    """A saved config dict without its retired settings (``RETIRED``)."""
+    d = dict(d)
+    for section, off in RETIRED.items():
+        if isinstance(d.get(section), dict):
+            d[section] = {k: v for k, v in d[section].items() if k not in off}
+    return d
+
+
 #: the metadata of a config field that is no setting: a config file cannot set it
 #: (``apply_overrides``) and the run does not save it (``settings_dict``)
 NOT_A_SETTING = {"setting": False}
@@ -154,8 +181,9 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> RunConfig:
+        """A saved config (``to_dict``'s, a checkpoint's), less any retired setting."""
         cfg = cls()
-        apply_overrides(cfg, d)
+        apply_overrides(cfg, without_retired(d))
         return cfg
 
 

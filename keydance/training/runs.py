@@ -10,6 +10,7 @@ from pathlib import Path
 
 from keydance.checkpoint import load_checkpoint
 from keydance.errors import KeydanceError, atomic_write
+from keydance.model.config import retired_settings
 from keydance.training.distributed import Distributed
 
 
@@ -74,7 +75,12 @@ def open_run(out: str, resume: bool, dist: Distributed):
     if resume:
         if not last_path.is_file():
             raise KeydanceError("--resume: no checkpoint-last.pt to resume from", run)
-        return run, lock, load_checkpoint(last_path)
+        ck = load_checkpoint(last_path)
+        retired = retired_settings(ck["config"])
+        if retired:
+            raise KeydanceError(f"--resume: this run was trained with {', '.join(retired)}, which this keydance "
+                                "no longer has, so the resume would not be exact", last_path)
+        return run, lock, ck
     if last_path.exists() and dist.main:
         raise KeydanceError("run folder already has a checkpoint; pass --resume or choose a new --out", run)
     return run, lock, None
