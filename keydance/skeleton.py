@@ -111,13 +111,8 @@ class Skeleton:
         return _parse(data, where)
 
 
-def _parse(data: dict, where: str) -> Skeleton:
-    def need(key: str):
-        if key not in data:
-            raise KeydanceError(f"skeleton definition is missing {key!r}", where)
-        return data[key]
-
-    entries = need("joints")
+def _joint_tree(entries, where: str) -> tuple[list[str], list[int]]:
+    """(names, parent indices, -1 for the root) of a skeleton's ``joints`` entries."""
     if not isinstance(entries, list) or not entries:
         raise KeydanceError("'joints' must be a non-empty list of [name, parent] pairs", where)
     names: list[str] = []
@@ -137,6 +132,17 @@ def _parse(data: dict, where: str) -> Skeleton:
             raise KeydanceError(f"joint {e[0]!r} has unknown parent {e[1]!r}", where)
     if parents.count(-1) != 1:
         raise KeydanceError("exactly one joint must have no parent", where)
+    return names, parents
+
+
+def _parse(data: dict, where: str) -> Skeleton:
+    def need(key: str):
+        if key not in data:
+            raise KeydanceError(f"skeleton definition is missing {key!r}", where)
+        return data[key]
+
+    entries = need("joints")
+    names, parents = _joint_tree(entries, where)
     source_index = None
     if all(len(e) >= 3 for e in entries):
         source_index = tuple(int(e[2]) for e in entries)

@@ -161,3 +161,23 @@ def test_synthesize_can_be_called_again(tiny_cyprus):
         r = keydance.synthesize(tiny_cyprus, [f"{first}@0", f"{first}@20"], [20], follow=False)
         assert r.positions.shape[0] == 21
     assert callable(keydance.synthesize)
+
+
+#: Size limits of the package's code: lines of a module, lines of a function (its decorators,
+#: signature, docstring and body).
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 400, 60
+
+
+def test_no_module_or_function_is_too_long():
+    long_modules, long_functions = [], []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        text = path.read_text()
+        name = path.relative_to(REPO)
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            long_modules.append(f"{name}: {len(text.splitlines())} lines")
+        for node in ast.walk(ast.parse(text, str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+                if node.end_lineno - first + 1 > MAX_FUNCTION_LINES:
+                    long_functions.append(f"{name}:{node.lineno} {node.name}: {node.end_lineno - first + 1} lines")
+    assert long_modules == [] and long_functions == []

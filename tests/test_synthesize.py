@@ -16,7 +16,7 @@ import pytest
 from conftest import CYPRUS_23, MELODY, REPO, needs_data, run_cli, torch_threads
 
 from keydance.errors import KeydanceError
-from keydance.synthesis import controls
+from keydance.synthesis import controls, ranges, variants
 from keydance.synthesis.controls import ControlWarning
 
 CLIP = CYPRUS_23 / "Theodora_Pleased.bvh"
@@ -157,7 +157,7 @@ def test_range_warnings_name_the_control_and_the_excess():
     fac = np.full((30, 5), 4.0)
     fac[:, 2] = 6.0
     with pytest.warns(ControlWarning) as rec:
-        msgs = controls.check_ranges(traj, fac, stats)
+        msgs = ranges.check_ranges(traj, fac, stats)
     assert len(rec) == 3 and len(msgs) == 3
     text = " | ".join(msgs)
     assert "root speed reaches 8.00 cm/frame" in text and "3.00 above" in text
@@ -165,7 +165,7 @@ def test_range_warnings_name_the_control_and_the_excess():
     assert "right_arm reaches 6.00" in text and "1.00 (20%) above" in text
     with warnings.catch_warnings():
         warnings.simplefilter("error", ControlWarning)
-        assert controls.check_ranges(traj * [0.5, 0.8, 1], fac * 0.5, stats) == []
+        assert ranges.check_ranges(traj * [0.5, 0.8, 1], fac * 0.5, stats) == []
 
 
 # ----------------------------------------------------------------------------- synthesis
@@ -225,7 +225,7 @@ def test_foot_lock_lowers_skating_and_variants_differ(trained_melody, melody_key
     print(f"variants differ by {r.variant_spread:.2f} cm per joint")
     assert r.variant_spread > 0.5
     off = np.linalg.norm((r.candidates[1].trajectory - r.trajectory)[:, [0, 2]], axis=-1)
-    assert 0 < off.max() <= controls.VARIANT_LATERAL_CM + 1e-9
+    assert 0 < off.max() <= variants.VARIANT_LATERAL_CM + 1e-9
     again = _quiet(synthesize, trained_melody, melody_keys, [30, 30], variants=3, seed=1)
     np.testing.assert_array_equal(again.candidates[2].trajectory, r.candidates[2].trajectory)  # seeded
 

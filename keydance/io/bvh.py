@@ -265,6 +265,24 @@ def load(path: str | os.PathLike) -> Motion:
     return motion
 
 
+def _depth_first_root(parents, children: dict[int, list[int]], path) -> int:
+    """The one root joint, the joints being in depth-first order from it (as BVH writes them)."""
+    roots = [j for j in range(len(parents)) if parents[j] < 0]
+    if len(roots) != 1:
+        raise KeydanceError("BVH needs exactly one root joint", path)
+    order = []
+
+    def walk(j):
+        order.append(j)
+        for c in children[j]:
+            walk(c)
+
+    walk(roots[0])
+    if order != list(range(len(parents))):
+        raise KeydanceError("joint order is not depth-first; cannot write BVH", path)
+    return roots[0]
+
+
 def save(motion: Motion, path: str | os.PathLike, precision: int = 6) -> None:
     """Write a rotation Motion as BVH (atomically). Position channels where the joint is the
     root or has them; rotations in each joint's own Euler order (ZXY where unknown)."""
@@ -307,20 +325,7 @@ def save(motion: Motion, path: str | os.PathLike, precision: int = 6) -> None:
             out.append(pad + "  }")
         out.append(pad + "}")
 
-    roots = [j for j in range(J) if motion.parents[j] < 0]
-    if len(roots) != 1:
-        raise KeydanceError("BVH needs exactly one root joint", path)
-    order_check = []
-
-    def walk(j):
-        order_check.append(j)
-        for c in children[j]:
-            walk(c)
-
-    walk(roots[0])
-    if order_check != list(range(J)):
-        raise KeydanceError("joint order is not depth-first; cannot write BVH", path)
-    emit(roots[0], 0)
+    emit(_depth_first_root(motion.parents, children, path), 0)
     data = np.concatenate(columns, axis=1)
     out.append("MOTION")
     out.append(f"Frames: {motion.num_frames}")

@@ -32,25 +32,7 @@ def animation_frames(positions: np.ndarray, parents: Sequence[int], key_frames: 
     frames = sorted(set(range(0, T, max(1, int(stride)))) | set(keys))
     bones = _bones(parents)
     floor = float(pos[..., 1].min())
-    lo, hi = pos.reshape(-1, 3).min(0), pos.reshape(-1, 3).max(0)
-    centre = (lo + hi) / 2
-    half = max(float((hi - lo)[[0, 2]].max()) / 2, float(hi[1] - floor) / 2, 50.0) * 1.05
-
-    dpi = 80
-    fig = plt.figure(figsize=(size / dpi, size / dpi), dpi=dpi, facecolor=BACKGROUND)
-    ax = fig.add_axes([0, 0, 1, 1], projection="3d", facecolor=BACKGROUND)
-    # World (x, y up, z) is drawn as matplotlib's (x, -z, y): a rotation, so nothing is mirrored.
-    ax.set_xlim(centre[0] - half, centre[0] + half)
-    ax.set_ylim(-centre[2] - half, -centre[2] + half)
-    ax.set_zlim(floor, floor + 2 * half)
-    ax.set_box_aspect((1, 1, 1), zoom=1.25)
-    ax.view_init(elev=15, azim=-60)
-    ax.set_axis_off()
-    # Floor grid
-    g = np.linspace(-half, half, 9)
-    for v in g:
-        ax.plot([centre[0] + v] * 2, [-centre[2] - half, -centre[2] + half], [floor] * 2, color="#3a4048", lw=0.6)
-        ax.plot([centre[0] - half, centre[0] + half], [-centre[2] + v] * 2, [floor] * 2, color="#3a4048", lw=0.6)
+    fig, ax = _stage(plt, pos, floor, size)
     if target_trajectory is not None:
         tr = np.asarray(target_trajectory, float)
         ax.plot(tr[:, 0], -tr[:, 2], np.full(len(tr), floor), "--", color=TARGET_COLOUR, lw=1.2)
@@ -80,6 +62,29 @@ def animation_frames(positions: np.ndarray, parents: Sequence[int], key_frames: 
             yield img.copy()
     finally:
         plt.close(fig)
+
+
+def _stage(plt, pos: np.ndarray, floor: float, size: int):
+    """(figure, 3D axes) framing the whole motion ``pos`` (T, J, 3) cm above its floor grid."""
+    lo, hi = pos.reshape(-1, 3).min(0), pos.reshape(-1, 3).max(0)
+    centre = (lo + hi) / 2
+    half = max(float((hi - lo)[[0, 2]].max()) / 2, float(hi[1] - floor) / 2, 50.0) * 1.05
+    dpi = 80
+    fig = plt.figure(figsize=(size / dpi, size / dpi), dpi=dpi, facecolor=BACKGROUND)
+    ax = fig.add_axes([0, 0, 1, 1], projection="3d", facecolor=BACKGROUND)
+    # World (x, y up, z) is drawn as matplotlib's (x, -z, y): a rotation, so nothing is mirrored.
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(-centre[2] - half, -centre[2] + half)
+    ax.set_zlim(floor, floor + 2 * half)
+    ax.set_box_aspect((1, 1, 1), zoom=1.25)
+    ax.view_init(elev=15, azim=-60)
+    ax.set_axis_off()
+    # Floor grid
+    g = np.linspace(-half, half, 9)
+    for v in g:
+        ax.plot([centre[0] + v] * 2, [-centre[2] - half, -centre[2] + half], [floor] * 2, color="#3a4048", lw=0.6)
+        ax.plot([centre[0] - half, centre[0] + half], [-centre[2] + v] * 2, [floor] * 2, color="#3a4048", lw=0.6)
+    return fig, ax
 
 
 def _stride_for(T: int, max_frames: int) -> int:

@@ -31,7 +31,8 @@ from keydance.features import facing_angle
 from keydance.kinematics import foot_contacts, foot_skating, velocities, velocity_factors
 from keydance.motion import Motion
 from keydance.skeleton import NUM_PARTS, PART_NAMES, Skeleton
-from keydance.synthesis import controls, ik
+from keydance.synthesis import controls, ik, ranges
+from keydance.synthesis import variants as variants_
 from keydance.synthesis.export import export_motion, rig_from_keyframes, save_candidate
 from keydance.synthesis.keyframes import Keyframe, clip_controls, normalise_keyframes
 
@@ -141,8 +142,8 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
                velocity_scale: float = 1.0, part_scale: Mapping[str, float] | None = None,
                velocity_curve: str | os.PathLike | None = None, part_factors: Mapping[str, float] | None = None,
                foot_lock: bool = False, variants: int = 1, seed: int = 0, fps: float | None = None,
-               device: str = "cpu", lateral_cm: float = controls.VARIANT_LATERAL_CM,
-               factor_fraction: float = controls.VARIANT_FACTOR_FRACTION, follow: bool = True) -> Synthesis:
+               device: str = "cpu", lateral_cm: float = variants_.VARIANT_LATERAL_CM,
+               factor_fraction: float = variants_.VARIANT_FACTOR_FRACTION, follow: bool = True) -> Synthesis:
     """Generate a dance through ``keyframes``.
 
     checkpoint: a .pt path, a loaded checkpoint dict, or a ``LoadedModel`` (``load_model``'s:
@@ -173,23 +174,17 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     keys = normalise_keyframes(keyframes, skel)
     key_frames = controls.key_frames_of(lengths, len(keys))
     lengths = [int(n) for n in lengths]
-    T = int(key_frames[-1]) + 1
     stats = ck.get("data_stats", {})
     if fps is None:
         fps = next((k.motion.fps for k in keys if k.motion is not None), DEFAULT_FPS.get(skel.name, FALLBACK_FPS))
 
-    poses = np.stack([k.pose for k in keys])  # (K, J, 3)
-    key_roots = poses[:, skel.root_index]
-    key_facing = facing_angle(poses, skel)
-    clip_path, clip_factors = clip_controls(keys, key_frames, lengths, skel)
-    path, spec = controls.make_trajectory(trajectory, key_roots, key_frames, key_facing, clip_path)
-    path[key_frames] = key_roots  # the keyframes' roots are where the path must pass
-    factors = _target_factors(clip_factors, stats, T, part_factors, velocity_curve, velocity_scale, part_scale)
-    messages = controls.check_ranges(path, factors, stats)
-
+    key_facing = facing_angle(np.stack([k.pose for k in keys]), skel)
+    path, spec, factors = _controls(keys, key_frames, lengths, skel, key_facing, trajectory, stats,
+                                    (part_factors, velocity_curve, velocity_scale, part_scale))
+    messages = ranges.check_ranges(path, factors, stats)
     rng = np.random.default_rng(seed)
-    plans = [(path, factors)] + [controls.perturb(path, factors, key_frames, key_facing, rng, lateral_cm,
-                                                  factor_fraction) for _ in range(variants - 1)]
+    plans = [(path, factors)] + [variants_.perturb(path, factors, key_frames, key_facing, rng, lateral_cm,
+                                                   factor_fraction) for _ in range(variants - 1)]
     raw = _generate(net, skel, keys, key_frames, plans, device, follow)
     rig, reference = rig_from_keyframes(keys, skel, key_frames, fps)
     candidates = [_post_process(raw_c, traj, fac, key_frames, skel, rig, reference, foot_lock, fps)
@@ -198,6 +193,19 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     return Synthesis(candidates=candidates, key_frames=key_frames, keyframes=keys, lengths=lengths, skeleton=skel,
                      fps=float(fps), trajectory_spec=spec, warnings=messages, keyframe_error=key_err,
                      variant_spread=_variant_spread(candidates))
+
+
+def _controls(keys: list[Keyframe], key_frames: np.ndarray, lengths: list[int], skel: Skeleton,
+              key_facing: np.ndarray, trajectory: str | None, stats: Mapping, factor_options: tuple):
+    """(root path (T, 3), its resolved spec, target factors (T, 5)) of a request: the trajectory
+    through the keyframes' roots, and the factors of ``_target_factors`` (``factor_options``:
+    part_factors, velocity_curve, velocity_scale, part_scale)."""
+    key_roots = np.stack([k.pose for k in keys])[:, skel.root_index]
+    clip_path, clip_factors = clip_controls(keys, key_frames, lengths, skel)
+    path, spec = controls.make_trajectory(trajectory, key_roots, key_frames, key_facing, clip_path)
+    path[key_frames] = key_roots  # the keyframes' roots are where the path must pass
+    factors = _target_factors(clip_factors, stats, int(key_frames[-1]) + 1, *factor_options)
+    return path, spec, factors
 
 
 def _check_variants(variants) -> None:

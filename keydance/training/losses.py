@@ -25,9 +25,28 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
     Returns a dict of scalar tensors: rec, bone, contact, velocity, con, root, key, vfac, total.
     """
     u = cfg.length_unit_cm
+    rec = _reconstruction(pred, batch, model)
+    pos = pred["positions"] / u  # (B, N, J, 3)
+    bone, contact, velocity = _consistency(pred, batch, model, pos, bones, u)
+    con = bone + contact + velocity
+    # --- root smoothness ---
+    root_seq = torch.cat([batch["root"][:, :1], pred["root"]], 1) / u
+    fac_seq = torch.cat([batch["facing"][:, :1], pred["facing"]], 1)
+    root = (torch.diff(root_seq, dim=1) ** 2).sum(-1).mean() + (torch.diff(fac_seq, dim=1) ** 2).mean()
+    key = _key(pred, batch, cfg, pos)
+    # --- velocity factors of the predicted motion against the given ones ---
+    vfac = (((pred["vfac"] - batch["vfac"][:, 1:]) / (cfg.vfac_unit or u)) ** 2).sum(-1).mean()
+    total = cfg.w_rec * rec + cfg.w_con * con + cfg.w_root * root + cfg.w_vfac * vfac
+    if use_key:
+        total = total + cfg.w_key * key
+    return {"total": total, "rec": rec, "con": con, "bone": bone, "contact": contact, "velocity": velocity,
+            "root": root, "key": key, "vfac": vfac}
+
+
+def _reconstruction(pred: dict, batch: dict, model) -> torch.Tensor:
+    """L_rec: the MSE of the z-scored pose, root, facing, contacts and velocities of frames 1..N."""
     gt = {k: batch[k][:, 1:] for k in ("local", "root", "facing", "contacts", "vel")}
     N = gt["root"].shape[1]
-    # --- reconstruction (z-scored) ---
     # 0.1: the root error is scaled by droot_std, the spread of one frame's root step rather than
     # of root positions, so its z-score can run far above the other groups'; 0.1 keeps it from
     # swamping L_rec. 0.5: the (cos, sin) error summed over its two components, halved to their
@@ -45,7 +64,7 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
         if "arrival_weight" in batch:
             wf = torch.cat([wf[:, :-1], wf[:, -1:] + batch["arrival_weight"][:, None]], 1)
         local, contacts, vel = local * wf, contacts * wf, vel * w
-    rec = (
+    return (
         local
         + (((pred["root"] - gt["root"]) / model.droot_std) ** 2).mean(-1) * 0.1
         + ((torch.cos(pred["facing"]) - torch.cos(gt["facing"])) ** 2 + (torch.sin(pred["facing"])
@@ -53,8 +72,11 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
         + contacts
         + vel
     ).mean()
-    pos = pred["positions"] / u  # (B, N, J, 3)
-    # --- consistency ---
+
+
+def _consistency(pred: dict, batch: dict, model, pos: torch.Tensor, bones, u: float):
+    """(L_bone, L_contact, L_velocity): bone lengths against the clip's, planted feet that move,
+    predicted velocities against the positions' own differences (from keyframe k1)."""
     b = bones
     child, parent = model.bone_index[:, 0], model.bone_index[:, 1]
     length = torch.sqrt(((pos[:, :, child] - pos[:, :, parent]) ** 2).sum(-1) + 1e-8)
@@ -64,12 +86,13 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
     key0 = model.to_global(batch["local"][:, 0], batch["root"][:, 0], batch["facing"][:, 0])[:, None] / u
     diffs = torch.diff(torch.cat([key0, pos], 1), dim=1)
     velocity = _mse_over_frames((pred["vel"] / u - diffs) ** 2)
-    con = bone + contact + velocity
-    # --- root smoothness ---
-    root_seq = torch.cat([batch["root"][:, :1], pred["root"]], 1) / u
-    fac_seq = torch.cat([batch["facing"][:, :1], pred["facing"]], 1)
-    root = (torch.diff(root_seq, dim=1) ** 2).sum(-1).mean() + (torch.diff(fac_seq, dim=1) ** 2).mean()
-    # --- keyframes: p_t = {p^r, p^b} against the keyframes' ---
+    return bone, contact, velocity
+
+
+def _key(pred: dict, batch: dict, cfg: LossConfig, pos: torch.Tensor) -> torch.Tensor:
+    """L_key: p_t = {p^r, p^b} of the frames near each keyframe against that keyframe's."""
+    u = cfg.length_unit_cm
+    N = pred["root"].shape[1]
     m = cfg.key_frames
 
     def p_of(local, root_):
@@ -90,13 +113,7 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
         key = ((1 - w) * e1 + w * e2).mean()
     if cfg.key_unit:
         key = key * (u / cfg.key_unit) ** 2
-    # --- velocity factors of the predicted motion against the given ones ---
-    vfac = (((pred["vfac"] - batch["vfac"][:, 1:]) / (cfg.vfac_unit or u)) ** 2).sum(-1).mean()
-    total = cfg.w_rec * rec + cfg.w_con * con + cfg.w_root * root + cfg.w_vfac * vfac
-    if use_key:
-        total = total + cfg.w_key * key
-    return {"total": total, "rec": rec, "con": con, "bone": bone, "contact": contact, "velocity": velocity,
-            "root": root, "key": key, "vfac": vfac}
+    return key
 
 
 def keydance_losses(pred: dict, batch: dict, net: KeydanceNet, cfg: RunConfig) -> dict:
