@@ -115,6 +115,7 @@ def _config(tmp_path, name, teacher=""):
     return p
 
 
+@pytest.mark.slow
 @needs_data
 def test_training_with_a_teacher_runs_resumes_exactly_and_differs(cache5, tmp_path):  # noqa: F811
     a = trained_and_resumed_exactly(_config(tmp_path, "taught.json", str(SHIPPED)), cache5, tmp_path)
@@ -136,6 +137,7 @@ def test_a_missing_teacher_is_a_one_line_error(cache5, tmp_path):  # noqa: F811
     assert len(r.stderr.strip().splitlines()) == 1 and str(missing) in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 @needs_data
 def test_a_resume_with_another_teacher_behind_the_path_is_refused(cache5, tmp_path):  # noqa: F811
     """The run keeps its teacher's SHA-256: if the file at train.vfac_teacher changes between the

@@ -193,6 +193,7 @@ def reference(tiny):
     return load_checkpoint(folder / "reference" / "checkpoint-last.pt")
 
 
+@pytest.mark.slow
 def test_killed_runs_resume_to_the_uninterrupted_result(tiny, reference):
     """Killed four times (a random step in; during a checkpoint write, twice; at a random moment),
     resumed each time; the first start and the last resume are the real command."""
@@ -343,6 +344,7 @@ def test_non_finite_loss_names_a_component_term(tiny, tmp_path):
     assert "loss term 'total'" not in line, line
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_stop_signal_saves_every_step_done(tiny, reference, sig):
     """SIGTERM (what torchrun, a scheduler or `kill` sends) or Ctrl-C stops the real command

@@ -113,6 +113,22 @@ def cache(tmp_path_factory):
 
 
 @needs_data
+def test_a_two_step_rmi_run_saves_an_rmi_checkpoint(cache, tmp_path):
+    """The quick smoke test of RMI training (``test_train_then_inbetween`` is the whole path)."""
+    from keydance.baselines.rmi import build_rmi
+    from keydance.training.loop import train_rmi
+
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    summary = train_rmi(cache, str(tmp_path / "run"), max_steps=2, config=build_rmi_config("cpu", str(cfg)),
+                        progress=False)
+    assert summary["step"] == 2
+    net, _, skel = build_rmi(load_checkpoint(tmp_path / "run" / "checkpoint-last.pt"))
+    assert type(net).__name__ == "RMINet" and skel.name == "melody"
+
+
+@pytest.mark.slow
+@needs_data
 def test_train_then_inbetween(cache, tmp_path):
     cfg = tmp_path / "tiny.json"
     cfg.write_text(json.dumps(TINY))

@@ -100,6 +100,7 @@ def test_torchrun_two_processes(cache, tiny_config, tmp_path):
     assert steps == [1, 2]
 
 
+@pytest.mark.slow
 @needs_data
 def test_torchrun_stops_every_rank_on_sigterm(cache, tmp_path):
     """SIGTERM to torchrun reaches both ranks; they agree on the step to stop after (no rank left

@@ -117,6 +117,7 @@ def test_learning_rate_schedule():
         Curriculum(TrainConfig(lr_schedule="linear"))
 
 
+@pytest.mark.slow
 @needs_data
 def test_cosine_recipe_resumes_exactly(cache5, tmp_path):
     cfg = dict(TINY, train=dict(TINY["train"], steps=6, lr_schedule="cosine", warmup_steps=2, val_every=3,
@@ -202,6 +203,7 @@ def test_key_unit_weighs_the_keyframe_loss(N):
     assert float(hundred["total"]) < float(ten["total"])
 
 
+@pytest.mark.slow
 def test_compiled_step_gives_the_eager_loss():
     from keydance.model.compiled import compile_per_frame
 
@@ -235,6 +237,7 @@ def test_compiled_step_gives_the_eager_loss():
     assert torch.allclose(out[0][1], out[1][1], rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 @needs_data
 def test_resume_refuses_data_with_another_split(cache5, tmp_path, tiny_config_path):
     base = ("train", "--preset", "cpu", "--config", tiny_config_path, "--quiet", "--threads", "1")
@@ -246,6 +249,7 @@ def test_resume_refuses_data_with_another_split(cache5, tmp_path, tiny_config_pa
     assert r.returncode == 2 and "split" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+@pytest.mark.slow
 @needs_data
 def test_max_minutes_stops_with_a_resumable_checkpoint(cache5, tmp_path, tiny_config_path):
     """--max-minutes: a budget that is over after the first step stops the run there (not at
@@ -263,6 +267,7 @@ def test_max_minutes_stops_with_a_resumable_checkpoint(cache5, tmp_path, tiny_co
     assert r.returncode == 2 and "--max-minutes" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+@pytest.mark.slow
 @needs_data
 def test_no_compile_overrides_a_resumed_runs_config(cache5, tmp_path, tiny_config_path):
     """A run whose checkpoint asks for train.compile resumes eager with --no-compile, and its later
@@ -281,6 +286,7 @@ def test_no_compile_overrides_a_resumed_runs_config(cache5, tmp_path, tiny_confi
     assert after["step"] == 2 and after["config"]["train"]["compile"] is False
 
 
+@pytest.mark.slow
 @needs_data
 def test_init_from_starts_a_fine_tune_from_the_weights(cache5, tmp_path, tiny_config_path):
     """--init-from: the new run's step count starts at 0, its network starts from the checkpoint's
@@ -310,6 +316,7 @@ def test_init_from_starts_a_fine_tune_from_the_weights(cache5, tmp_path, tiny_co
     assert r.returncode == 2 and "network config" in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 @needs_data
 def test_validation_shared_by_ranks_equals_one_process(cache5, monkeypatch):
     """Under DDP every rank scores every world-th validation window and the per-transition
@@ -553,6 +560,7 @@ def trained_and_resumed_exactly(config, data, tmp_path) -> dict:
     return a
 
 
+@pytest.mark.slow
 @needs_data
 def test_control_augmented_training_runs_and_resumes_exactly(cache5, tmp_path, tiny_config_path):
     cfg = dict(TINY, train=dict(TINY["train"], vfac_aug=0.5, vfac_aug_scale=[1.1, 1.5]))
@@ -594,6 +602,7 @@ def test_fast_windows_are_the_recordings_whose_parts_outrun_their_path(cache5, p
     assert not np.array_equal(other["local"], fast["local"])  # the two pools are told apart
 
 
+@pytest.mark.slow
 @needs_data
 def test_fast_limb_training_runs_resumes_exactly_and_differs(cache5, tmp_path, tiny_config_path):
     p = tmp_path / "fast.json"
@@ -613,6 +622,22 @@ def test_bad_fast_limb_settings_are_refused_naming_the_file(tmp_path, train):
     with pytest.raises(KeydanceError, match="fast_share|fast_parts") as err:
         build_config("cpu", str(p))
     assert str(p) in str(err.value)
+
+
+@needs_data
+def test_the_shipped_recipes_switches_train_a_step(cache5, tmp_path):
+    """The quick smoke test of the shipped melody recipe's settings (its stage 4: control
+    augmentation with the keyframe k2 kept, fast-limb windows, no key loss, the interpolation
+    prior, a cosine schedule) for one step; the slow tests check that such runs resume exactly."""
+    cfg = build_config("cpu", ablation="no_key_loss")
+    apply_overrides(cfg, TINY)
+    apply_overrides(cfg, {"train": {"vfac_aug": 0.5, "vfac_aug_scale": [1.2, 1.8], "vfac_aug_arrival": 25.0,
+                                    "fast_share": 0.5, "fast_top": 0.25, "steps": 2, "lr_schedule": "cosine",
+                                    "warmup_steps": 1}, "model": {"interp_prior": True}, "loss": {"vfac_unit": 1.0}})
+    summary = training_loop.train(cfg, [str(cache5)], str(tmp_path / "run"), progress=False)
+    ck = load_checkpoint(tmp_path / "run" / "checkpoint-last.pt")
+    assert summary["step"] == ck["step"] == 2 and ck["config"]["train"]["vfac_aug"] == 0.5
+    assert all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
 
 
 def test_a_saved_config_with_retired_settings_loads_but_does_not_resume(tmp_path):
