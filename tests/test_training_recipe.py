@@ -152,7 +152,16 @@ def test_second_run_on_a_folder_stops_naming_the_holder(cache5, tmp_path, tiny_c
         assert f"pid {os.getpid()}" in err
     finally:
         lock.close()
-    # The first run is gone (its lock file stays behind, unlocked): a new run and --resume go ahead.
+    assert (run / ".lock").is_file()  # the first run is gone; its lock file stays behind, unlocked
+
+
+@pytest.mark.slow
+@needs_data
+def test_a_folder_whose_run_is_gone_trains_and_resumes(cache5, tmp_path, tiny_config_path):
+    """The lock file a finished run leaves behind (unlocked) stops neither a new run nor --resume."""
+    run = tmp_path / "run"
+    run.mkdir()
+    hold_run_lock(run).close()
     assert (run / ".lock").is_file()
     r = run_cli("train", "--preset", "cpu", "--config", tiny_config_path, "--data", cache5, "--out", run,
                 "--quiet", "--max-steps", "1")
