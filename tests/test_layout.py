@@ -144,6 +144,15 @@ def test_training_imports_no_synthesis():
             assert not [e for e in edges if e.startswith("keydance.synthesis")], name
 
 
+def test_the_cli_imports_training_only_when_a_command_runs():
+    """``keydance train`` imports keydance.training inside the command (the other commands, and
+    ``keydance --help``, never load it)."""
+    for path in sorted((PACKAGE / "cli").glob("*.py")):
+        top = [n for n in ast.parse(path.read_text()).body if isinstance(n, (ast.Import, ast.ImportFrom))]
+        names = [getattr(n, "module", None) or n.names[0].name for n in top]
+        assert not [n for n in names if n == "keydance.training" or n.startswith("keydance.training.")], path.name
+
+
 def test_nothing_imports_the_cli():
     for name, edges in import_graph().items():
         if name.startswith("keydance.cli") or name == "keydance.__main__":
