@@ -93,7 +93,8 @@ def test_no_import_cycle():
 #: its own layer and the ones below, never one above (imports inside functions count too).
 LAYERS = [
     ["keydance.errors"],
-    ["keydance.rotations", "keydance.skeleton", "keydance.settings", "keydance.outputs"],
+    ["keydance.settings", "keydance.outputs"],  # setting ranges; every output checked before any is written
+    ["keydance.rotations", "keydance.skeleton"],
     ["keydance.motion", "keydance.kinematics"],
     ["keydance.features", "keydance.metrics"],
     ["keydance.io"],

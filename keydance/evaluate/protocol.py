@@ -30,7 +30,6 @@ from keydance.errors import KeydanceError
 from keydance.evaluate import DEFAULT_METHODS, FOLLOW_CHOICES, LENGTHS, METHODS, SPLITS, STRIDE
 from keydance.metrics import DELTA_R, DELTA_V, aggregate, concat, transition_metrics
 from keydance.evaluate.report import format_markdown, save_report
-from keydance.io import clip_stem
 from keydance.kinematics import foot_contacts, median_bone_lengths
 from keydance.motion import Motion
 
@@ -164,6 +163,11 @@ def predict_fn_for(method: str, checkpoint: str | os.PathLike | None = None, fol
 
     net, _, skel = build_model(ck)
     return model_predict_fn(net, skel, follow=follow), skel
+
+
+def clip_stem(path: Path) -> str:
+    """A clip's name as the splits record it: a folder's name, a file's stem."""
+    return path.name if path.is_dir() else path.stem
 
 
 def split_stems(ck: dict, which: str) -> set[str]:

@@ -14,11 +14,6 @@ from keydance.motion import Motion
 from keydance.skeleton import Skeleton, drop_pattern_matches, get_skeleton, recognise
 
 
-def clip_stem(path: Path) -> str:
-    """A clip's name as the splits record it: a folder's name, a file's stem."""
-    return path.name if path.is_dir() else path.stem
-
-
 def detect_format(path: Path) -> str:
     if path.is_dir():
         if (path / "skeletons.json").is_file():

@@ -62,8 +62,8 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
     set_seed(cfg.train.seed)
     td = load_training_data(cfg.train, data, run, skeleton, dist)
     if ck is not None and ck.get("split") and (ck["split"] != td.split or ck.get("excluded", {}) != td.excluded):
-        raise KeydanceError("--resume: the data's train/validation/test split is not the run's (prepare it "
-                            "with the run's --test-fraction, --val-fraction and --seed)", run)
+        raise KeydanceError("--resume: the data's train/validation/test split (or the stretches it leaves out of "
+                            "training) is not the run's (prepare it with the run's split settings)", run)
     init = None
     if ck is None and getattr(cfg.train, "init_from", ""):
         init = initial_weights(cfg, td)
