@@ -299,3 +299,17 @@ def scale_factors(base: np.ndarray, velocity_scale: float = 1.0,
     for name, s in check_parts(part_scale, "part scale").items():
         scale[PART_NAMES.index(name)] *= s
     return base * scale
+
+
+#: Speeds and factors are checked as means over this many frames (the controllers' window), so
+#: that a clip's own single-frame peaks (1% of training frames are above the 99th percentile)
+#: do not warn.
+CHECK_WINDOW = 7
+
+
+def window_mean(x: np.ndarray, n: int = CHECK_WINDOW) -> np.ndarray:
+    """(T, D) -> (T - n + 1, D) moving mean (the whole mean when T < n)."""
+    if len(x) < n:
+        return x.mean(axis=0, keepdims=True)
+    c = np.cumsum(np.concatenate([np.zeros((1,) + x.shape[1:]), x]), axis=0)
+    return (c[n:] - c[:-n]) / n

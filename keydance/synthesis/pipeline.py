@@ -195,26 +195,6 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
                      variant_spread=_variant_spread(candidates))
 
 
-def _controls(keys: list[Keyframe], key_frames: np.ndarray, lengths: list[int], skel: Skeleton,
-              key_facing: np.ndarray, trajectory: str | None, stats: Mapping, factor_options: tuple):
-    """(root path (T, 3), its resolved spec, target factors (T, 5)) of a request: the trajectory
-    through the keyframes' roots, and the factors of ``_target_factors`` (``factor_options``:
-    part_factors, velocity_curve, velocity_scale, part_scale)."""
-    key_roots = np.stack([k.pose for k in keys])[:, skel.root_index]
-    clip_path, clip_factors = clip_controls(keys, key_frames, lengths, skel)
-    path, spec = controls.make_trajectory(trajectory, key_roots, key_frames, key_facing, clip_path)
-    path[key_frames] = key_roots  # the keyframes' roots are where the path must pass
-    factors = _target_factors(clip_factors, stats, int(key_frames[-1]) + 1, *factor_options)
-    return path, spec, factors
-
-
-def _check_variants(variants) -> None:
-    if isinstance(variants, bool) or not isinstance(variants, (int, np.integer)) or variants < 1:
-        raise KeydanceError(f"variants must be a whole number of at least 1, got {variants!r}")
-    if variants > MAX_VARIANTS:
-        raise KeydanceError(f"variants {variants} is more than {MAX_VARIANTS}; generate in several calls")
-
-
 def _target_factors(clip_factors: np.ndarray | None, stats: Mapping, T: int,
                     part_factors: Mapping[str, float] | None, velocity_curve: str | os.PathLike | None,
                     velocity_scale: float, part_scale: Mapping[str, float] | None) -> np.ndarray:
@@ -255,6 +235,26 @@ def _generate(net, skel: Skeleton, keys: list[Keyframe], key_frames: np.ndarray,
         pos[key_frames] = np.stack([k.pose for k in keys])
         out.append(pos)
     return out
+
+
+def _controls(keys: list[Keyframe], key_frames: np.ndarray, lengths: list[int], skel: Skeleton,
+              key_facing: np.ndarray, trajectory: str | None, stats: Mapping, factor_options: tuple):
+    """(root path (T, 3), its resolved spec, target factors (T, 5)) of a request: the trajectory
+    through the keyframes' roots, and the factors of ``_target_factors`` (``factor_options``:
+    part_factors, velocity_curve, velocity_scale, part_scale)."""
+    key_roots = np.stack([k.pose for k in keys])[:, skel.root_index]
+    clip_path, clip_factors = clip_controls(keys, key_frames, lengths, skel)
+    path, spec = controls.make_trajectory(trajectory, key_roots, key_frames, key_facing, clip_path)
+    path[key_frames] = key_roots  # the keyframes' roots are where the path must pass
+    factors = _target_factors(clip_factors, stats, int(key_frames[-1]) + 1, *factor_options)
+    return path, spec, factors
+
+
+def _check_variants(variants) -> None:
+    if isinstance(variants, bool) or not isinstance(variants, (int, np.integer)) or variants < 1:
+        raise KeydanceError(f"variants must be a whole number of at least 1, got {variants!r}")
+    if variants > MAX_VARIANTS:
+        raise KeydanceError(f"variants {variants} is more than {MAX_VARIANTS}; generate in several calls")
 
 
 def _post_process(raw: np.ndarray, traj: np.ndarray, fac: np.ndarray, key_frames: np.ndarray, skel: Skeleton,

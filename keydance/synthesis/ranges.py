@@ -9,21 +9,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from keydance.skeleton import PART_NAMES
-from keydance.synthesis.controls import warn
-
-
-#: Speeds and factors are checked as means over this many frames (the controllers' window), so
-#: that a clip's own single-frame peaks (1% of training frames are above the 99th percentile)
-#: do not warn.
-CHECK_WINDOW = 7
-
-
-def _window_mean(x: np.ndarray, n: int = CHECK_WINDOW) -> np.ndarray:
-    """(T, D) -> (T - n + 1, D) moving mean (the whole mean when T < n)."""
-    if len(x) < n:
-        return x.mean(axis=0, keepdims=True)
-    c = np.cumsum(np.concatenate([np.zeros((1,) + x.shape[1:]), x]), axis=0)
-    return (c[n:] - c[:-n]) / n
+from keydance.synthesis.controls import CHECK_WINDOW, window_mean, warn
 
 
 def check_ranges(trajectory: np.ndarray, factors: np.ndarray, stats: Mapping) -> list[str]:
@@ -36,7 +22,7 @@ def check_ranges(trajectory: np.ndarray, factors: np.ndarray, stats: Mapping) ->
     """
     msgs = []
     if len(trajectory) >= 2 and "root_speed_p99" in stats:
-        speed = _window_mean(np.linalg.norm(np.diff(trajectory[:, [0, 2]], axis=0), axis=-1)[:, None])[:, 0]
+        speed = window_mean(np.linalg.norm(np.diff(trajectory[:, [0, 2]], axis=0), axis=-1)[:, None])[:, 0]
         lim = float(stats["root_speed_p99"])
         if speed.max() > lim:
             t = int(speed.argmax()) + 1 + min(CHECK_WINDOW, len(trajectory) - 1) // 2
@@ -53,7 +39,7 @@ def check_ranges(trajectory: np.ndarray, factors: np.ndarray, stats: Mapping) ->
                         f"below the training range {lo:.1f}..{hi:.1f} cm")
     if "velocity_factor_p99" in stats and len(factors) >= 2:
         p99 = np.asarray(stats["velocity_factor_p99"], float)
-        top = _window_mean(factors[1:]).max(axis=0)
+        top = window_mean(factors[1:]).max(axis=0)
         for i, part in enumerate(PART_NAMES):
             if top[i] > p99[i]:
                 msgs.append(f"velocity factor of {part} reaches {top[i]:.2f} cm/frame, {top[i] - p99[i]:.2f} "
