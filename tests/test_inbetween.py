@@ -139,7 +139,8 @@ def test_evaluate_split_keeps_the_checkpoints_validation_or_test_clips(tiny_cypr
     split = load_checkpoint(tiny_cyprus)["split"]
     clips = {}
     for which in ("val", "test"):
-        run = evaluate_checkpoints([CYPRUS_23], [tiny_cyprus], ["interpolation"], [10], split=which, follow="off")
+        run = evaluate_checkpoints([CYPRUS_23], [tiny_cyprus], ["interpolation"], [10], split=which, follow="off",
+                                   stride=100)  # a few transitions a clip: the clips are what is checked
         clips[which] = {Path(c).stem for c in run["clips"]}
         assert clips[which] == {n for n, s in split.items() if s == which}, (which, split)
     assert clips["val"] and clips["test"] and not clips["val"] & clips["test"]
@@ -162,7 +163,8 @@ def test_evaluate_keeps_a_row_per_checkpoint_of_one_run(tiny_cyprus, tmp_path):
     last, best = run / "checkpoint-last.pt", run / "checkpoint-best.pt"
     shutil.copy(tiny_cyprus, last)
     shutil.copy(tiny_cyprus, best)
-    res = evaluate_checkpoints([CYPRUS_23], [last, best], [], [10], split="val", follow="off")["results"]
+    res = evaluate_checkpoints([CYPRUS_23], [last, best], [], [10], split="val", follow="off",
+                               stride=100)["results"]  # a few transitions: the rows are what is checked
     assert set(res) == {"run/checkpoint-last (network only)", "run/checkpoint-best (network only)"}
     with pytest.raises(KeydanceError, match="given twice"):
         evaluate_checkpoints([CYPRUS_23], [last, last], [], [10], split="val", follow="off")
