@@ -112,9 +112,8 @@ def _check_checkpoint_output(dst, srcs, force: bool, mark: str) -> None:
 
 def build_model(ck: dict):
     """The network of a loaded checkpoint, weights loaded, in eval mode: (net, config, skeleton).
-    The model family is the registry's for the config's kind (``keydance.model.registry``); the
-    paper's network is always registered, a baseline once ``keydance.baselines`` is imported."""
-    from keydance import losses  # noqa: F401  (registers the "keydance" family)
+    The model family is the registry's for the config's kind (``keydance.model.registry``), which
+    imports that family's module only (no training code)."""
     from keydance.model.registry import build_from_checkpoint
 
     return build_from_checkpoint(ck)

@@ -252,7 +252,7 @@ def test_config_values_are_range_checked(tmp_path):
              ({"train": {"lr": 1e300}}, "train.lr", "1e+300"),
              ({"train": {"steps": -1}}, "train.steps", "[0, 1000000000]"),
              ({"train": {"val_lengths": [10, 0]}}, "train.val_lengths[1]", "[1, 400]"),
-             ({"train": {"tempo": [float("inf")]}}, "train.tempo[0]", "(0, 10]"),
+             ({"train": {"vfac_aug_scale": [1.2, float("inf")]}}, "train.vfac_aug_scale[1]", "(0, 100]"),
              ({"train": {"seed": -1}}, "train.seed", "[0, 4294967295]"),
              ({"train": {"min_len_start": 50, "max_len_start": 10}}, "train.min_len_start", "at most"),
              ({"model": {"tf_heads": 0}}, "model.tf_heads", "[1, 256]"),

@@ -1,4 +1,5 @@
-"""The teacher of the control-augmented windows (keydance.distil, train.vfac_teacher)."""
+"""The teacher of the control-augmented windows (keydance.synthesis.teacher, passed in to training;
+train.vfac_teacher)."""
 
 from __future__ import annotations
 
@@ -16,11 +17,13 @@ from keydance.checkpoint import load_checkpoint, save_checkpoint
 from keydance.data.augment import scale_factor_controls
 from keydance.data.cache import load_clips, read_index
 from keydance.data.windows import WindowSampler
-from keydance.distil import TARGETS, FollowTeacher
 from keydance.errors import KeydanceError
 from keydance.features import compute_features, positions_from_features
 from keydance.kinematics import velocity_factors
+from keydance.model import build_config
 from keydance.skeleton import get_skeleton
+from keydance.synthesis.teacher import TARGETS, FollowTeacher
+from keydance.training.loop import train
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "melody.pt"
 
@@ -92,6 +95,17 @@ def test_a_teacher_of_another_skeleton_is_refused_naming_it():
     assert str(cyprus) in str(err.value)
 
 
+@needs_data
+def test_train_takes_the_teacher_exactly_when_the_config_asks_for_one(cache5, tmp_path):  # noqa: F811
+    asks = build_config("cpu", str(_config(tmp_path, "t.json", str(SHIPPED))))
+    with pytest.raises(KeydanceError, match="no teacher was passed"):
+        train(asks, [str(cache5)], str(tmp_path / "a"), max_steps=1, progress=False)
+    plain = build_config("cpu", str(_config(tmp_path, "p.json")))
+    with pytest.raises(KeydanceError, match="train.vfac_teacher is not set"):
+        train(plain, [str(cache5)], str(tmp_path / "b"), max_steps=1, progress=False,
+              teacher=FollowTeacher(str(SHIPPED)))
+
+
 def _config(tmp_path, name, teacher=""):
     train = dict(TINY["train"], vfac_aug=0.5, vfac_aug_scale=[0.6, 1.5])
     if teacher:
@@ -101,6 +115,7 @@ def _config(tmp_path, name, teacher=""):
     return p
 
 
+@pytest.mark.slow
 @needs_data
 def test_training_with_a_teacher_runs_resumes_exactly_and_differs(cache5, tmp_path):  # noqa: F811
     a = trained_and_resumed_exactly(_config(tmp_path, "taught.json", str(SHIPPED)), cache5, tmp_path)
@@ -122,6 +137,7 @@ def test_a_missing_teacher_is_a_one_line_error(cache5, tmp_path):  # noqa: F811
     assert len(r.stderr.strip().splitlines()) == 1 and str(missing) in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 @needs_data
 def test_a_resume_with_another_teacher_behind_the_path_is_refused(cache5, tmp_path):  # noqa: F811
     """The run keeps its teacher's SHA-256: if the file at train.vfac_teacher changes between the

@@ -58,7 +58,7 @@ def train_in_process(cache: Path, run: Path, cfg_file: Path, steps: int, seed: i
                      resume: bool = False) -> dict:
     """The library's train() here, on one thread (as the subprocesses below)."""
     from keydance.model import build_config
-    from keydance.train import train
+    from keydance.training.loop import train
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -193,6 +193,7 @@ def reference(tiny):
     return load_checkpoint(folder / "reference" / "checkpoint-last.pt")
 
 
+@pytest.mark.slow
 def test_killed_runs_resume_to_the_uninterrupted_result(tiny, reference):
     """Killed four times (a random step in; during a checkpoint write, twice; at a random moment),
     resumed each time; the first start and the last resume are the real command."""
@@ -352,6 +353,7 @@ def test_non_finite_loss_names_a_component_term(tiny, tmp_path, monkeypatch):
     assert "loss term 'total'" not in line, line
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_stop_signal_saves_every_step_done(tiny, reference, sig):
     """SIGTERM (what torchrun, a scheduler or `kill` sends) or Ctrl-C stops the real command

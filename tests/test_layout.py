@@ -100,17 +100,20 @@ LAYERS = [
     ["keydance.io"],
     ["keydance.data"],
     ["keydance.model"],
-    ["keydance.losses"],
-    ["keydance.checkpoint", "keydance.curriculum", "keydance.runs", "keydance.validation"],
+    ["keydance.checkpoint"],  # inference loads checkpoints through it: no training code below here
     ["keydance.synthesis"],
-    ["keydance.distil", "keydance.train"],  # training's teacher runs inference and the following step
     ["keydance.baselines"],
     ["keydance.evaluate"],
+    ["keydance.training"],  # the CLI's train command imports it when it runs
     ["keydance.render"],
     ["keydance.demo"],
     ["keydance.cli"],
     ["keydance", "keydance.__main__"],
 ]
+
+#: Imports that point up the layers on purpose, each inside a function only (checked): the
+#: "keydance" model family's losses are training code, imported when training first calls them.
+LAZY_UP = {("keydance.model.family", "keydance.training.losses")}
 
 
 def _layer(module: str) -> int:
@@ -121,8 +124,34 @@ def _layer(module: str) -> int:
 
 
 def test_imports_point_down_the_pipeline():
-    up = [f"{m} -> {e}" for m, edges in import_graph().items() for e in edges if _layer(e) > _layer(m)]
+    up = [f"{m} -> {e}" for m, edges in import_graph().items() for e in edges
+          if _layer(e) > _layer(m) and (m, e) not in LAZY_UP]
     assert up == []
+
+
+def test_the_lazy_upward_imports_are_inside_functions():
+    for module, target in LAZY_UP:
+        assert target in import_graph()[module], (module, target)
+        tree = ast.parse((REPO / (module.replace(".", "/") + ".py")).read_text())
+        top = [n for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))]
+        named = [getattr(n, "module", None) or n.names[0].name for n in top]
+        assert not [n for n in named if n == target or target.startswith(n + ".")], (module, target)
+
+
+def test_training_imports_no_synthesis():
+    """A teacher (which runs inference and the following step) is passed in to training."""
+    for name, edges in import_graph().items():
+        if name == "keydance.training" or name.startswith("keydance.training."):
+            assert not [e for e in edges if e.startswith("keydance.synthesis")], name
+
+
+def test_the_cli_imports_training_only_when_a_command_runs():
+    """``keydance train`` imports keydance.training inside the command (the other commands, and
+    ``keydance --help``, never load it)."""
+    for path in sorted((PACKAGE / "cli").glob("*.py")):
+        top = [n for n in ast.parse(path.read_text()).body if isinstance(n, (ast.Import, ast.ImportFrom))]
+        names = [getattr(n, "module", None) or n.names[0].name for n in top]
+        assert not [n for n in names if n == "keydance.training" or n.startswith("keydance.training.")], path.name
 
 
 def test_nothing_imports_the_cli():
@@ -142,3 +171,23 @@ def test_synthesize_can_be_called_again(tiny_cyprus):
         r = keydance.synthesize(tiny_cyprus, [f"{first}@0", f"{first}@20"], [20], follow=False)
         assert r.positions.shape[0] == 21
     assert callable(keydance.synthesize)
+
+
+#: Size limits of the package's code: lines of a module, lines of a function (its decorators,
+#: signature, docstring and body).
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 400, 60
+
+
+def test_no_module_or_function_is_too_long():
+    long_modules, long_functions = [], []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        text = path.read_text()
+        name = path.relative_to(REPO)
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            long_modules.append(f"{name}: {len(text.splitlines())} lines")
+        for node in ast.walk(ast.parse(text, str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+                if node.end_lineno - first + 1 > MAX_FUNCTION_LINES:
+                    long_functions.append(f"{name}:{node.lineno} {node.name}: {node.end_lineno - first + 1} lines")
+    assert long_modules == [] and long_functions == []

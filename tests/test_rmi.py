@@ -113,6 +113,22 @@ def cache(tmp_path_factory):
 
 
 @needs_data
+def test_a_two_step_rmi_run_saves_an_rmi_checkpoint(cache, tmp_path):
+    """The quick smoke test of RMI training (``test_train_then_inbetween`` is the whole path)."""
+    from keydance.baselines.rmi import build_rmi
+    from keydance.training.loop import train_rmi
+
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    summary = train_rmi(cache, str(tmp_path / "run"), max_steps=2, config=build_rmi_config("cpu", str(cfg)),
+                        progress=False)
+    assert summary["step"] == 2
+    net, _, skel = build_rmi(load_checkpoint(tmp_path / "run" / "checkpoint-last.pt"))
+    assert type(net).__name__ == "RMINet" and skel.name == "melody"
+
+
+@pytest.mark.slow
+@needs_data
 def test_train_then_inbetween(cache, tmp_path):
     cfg = tmp_path / "tiny.json"
     cfg.write_text(json.dumps(TINY))
@@ -128,12 +144,6 @@ def test_train_then_inbetween(cache, tmp_path):
     assert (run / "checkpoint-best.pt").is_file()
     again = subprocess.run(r.args, capture_output=True, text=True, env=env, timeout=120)
     assert again.returncode == 2 and "--resume" in again.stderr and "Traceback" not in again.stderr
-    typo = tmp_path / "typo.json"  # a train.trainable name that is no part of RMI's network
-    typo.write_text(json.dumps(dict(TINY, train=dict(TINY["train"], trainable=["lstmm"]))))
-    bad = subprocess.run([sys.executable, "-m", "keydance", "train", "--method", "rmi", "--data", str(cache),
-                          "--out", str(tmp_path / "typo-run"), "--max-steps", "1", "--config", str(typo),
-                          "--quiet", "--threads", "1"], capture_output=True, text=True, env=env, timeout=120)
-    assert bad.returncode == 2 and "lstmm" in bad.stderr and str(typo) in bad.stderr, bad.stderr[-2000:]
 
     clip, k1, N = MELODY / "DANCE_C_4", 30, 12
     req = tmp_path / "req.jsonl"

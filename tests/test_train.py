@@ -17,10 +17,10 @@ import torch
 from conftest import MELODY, needs_data, run_cli
 
 from keydance.checkpoint import load_checkpoint
-from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, build_config, preset
 from keydance.model.config import LossConfig, ModelConfig
 from keydance.skeleton import get_skeleton
+from keydance.training.losses import compute_losses
 
 TINY = {
     "train": {"batches_per_epoch": 2, "batch_size": 4, "checkpoint_every": 1, "val_max_windows": 4,
@@ -100,6 +100,7 @@ def test_torchrun_two_processes(cache, tiny_config, tmp_path):
     assert steps == [1, 2]
 
 
+@pytest.mark.slow
 @needs_data
 def test_torchrun_stops_every_rank_on_sigterm(cache, tmp_path):
     """SIGTERM to torchrun reaches both ranks; they agree on the step to stop after (no rank left
@@ -289,26 +290,3 @@ def test_velocity_factors_of_prediction_are_differentiable():
     grads = [p.grad for p in net.state_decoder.parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
     assert any(g.abs().sum() > 0 for g in grads)
-
-
-@needs_data
-def test_tempo_augmentation_resamples_the_clip():
-    from conftest import CYPRUS_23
-
-    from keydance.data.augment import retime_features
-    from keydance.features import motion_features, positions_from_features
-    from keydance.io import load_motion
-
-    m = load_motion(CYPRUS_23 / "Sophie_Sad.bvh")
-    sk = m.skeleton
-    f = motion_features(m, sk)
-    fast, slow = retime_features(f, sk, 1.25), retime_features(f, sk, 0.8)
-    assert fast.num_frames == len(np.arange(0, f.num_frames - 1 + 1e-9, 1.25))
-    assert slow.num_frames > f.num_frames > fast.num_frames
-    # Frame 4 of the fast copy is frame 5 of the clip; speeds scale with the tempo.
-    pos = lambda g: positions_from_features(g.root_position, g.facing_angle, g.local_positions, sk.root_index)  # noqa: E731
-    np.testing.assert_allclose(pos(fast)[4], pos(f)[5], atol=1e-6)
-    ratio = fast.velocity_factors[1:].mean() / f.velocity_factors[1:].mean()
-    assert 1.1 < ratio < 1.3
-    with pytest.raises(Exception, match="tempo"):
-        retime_features(f, sk, 0.0)

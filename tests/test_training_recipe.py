@@ -10,14 +10,17 @@ import torch
 from conftest import MELODY, needs_data, run_cli
 from test_train import TINY, _random_batch
 
-from keydance import train as train_mod
 from keydance.checkpoint import load_checkpoint
 from keydance.data.cache import read_index
 from keydance.errors import KeydanceError
-from keydance.losses import compute_losses
 from keydance.model import KeydanceNet, build_config, use_reference_step
 from keydance.model.config import ModelConfig, TrainConfig, apply_overrides
 from keydance.skeleton import get_skeleton
+from keydance.training import data as training_data
+from keydance.training import loop as training_loop
+from keydance.training.curriculum import Curriculum
+from keydance.training.losses import compute_losses
+from keydance.training.runs import hold_run_lock
 
 
 def _small_net():
@@ -49,7 +52,7 @@ def test_training_never_sees_the_test_clips(cache5, tmp_path, monkeypatch):
     split = {c["name"]: c["split"] for c in index["clips"]}
     assert sorted(split.values()) == ["test", "train", "train", "train", "val"]
     seen = {}
-    real_sampler, real_windows = train_mod.WindowSampler, train_mod.validation_windows
+    real_sampler, real_windows = training_data.WindowSampler, training_loop.validation_windows
 
     def sampler(clips, *a, **k):
         seen["train"] = [c.name for c in clips]
@@ -59,11 +62,11 @@ def test_training_never_sees_the_test_clips(cache5, tmp_path, monkeypatch):
         seen["val"] = [c.name for c in clips]
         return real_windows(clips, *a, **k)
 
-    monkeypatch.setattr(train_mod, "WindowSampler", sampler)
-    monkeypatch.setattr(train_mod, "validation_windows", windows)
+    monkeypatch.setattr(training_data, "WindowSampler", sampler)
+    monkeypatch.setattr(training_loop, "validation_windows", windows)
     cfg = build_config("cpu")
     apply_overrides(cfg, TINY)
-    train_mod.train(cfg, [str(cache5)], str(tmp_path / "run"), max_steps=2, progress=False)
+    training_loop.train(cfg, [str(cache5)], str(tmp_path / "run"), max_steps=2, progress=False)
     # training reads each training clip as its pieces (the stretches the split did not leave out)
     assert sorted(set(seen["train"])) == sorted(n for n, s in split.items() if s == "train")
     assert seen["val"] == [n for n, s in split.items() if s == "val"]
@@ -101,21 +104,22 @@ def test_fast_step_gives_the_plain_steps_loss_and_gradients(cfg):
 
 def test_learning_rate_schedule():
     c = TrainConfig(lr=2e-3, steps=100, lr_schedule="cosine", warmup_steps=10, lr_final=0.05)
-    cur = train_mod.Curriculum(c)
+    cur = Curriculum(c)
     assert cur.lr(0) == pytest.approx(2e-4) and cur.lr(9) == pytest.approx(2e-3)
     assert cur.lr(10) == pytest.approx(2e-3)
     assert cur.lr(55) == pytest.approx(2e-3 * (0.05 + 0.95 * 0.5))
     assert cur.lr(100) == pytest.approx(1e-4)
     lrs = [cur.lr(s) for s in range(10, 101)]
     assert all(a >= b for a, b in zip(lrs, lrs[1:]))
-    assert train_mod.Curriculum(TrainConfig()).lr(500) == 1e-4  # the paper's: constant
+    assert Curriculum(TrainConfig()).lr(500) == 1e-4  # the paper's: constant
     # a step budget holds the curriculum at its last lengths instead of stopping
     assert cur.lengths(10_000) == cur.lengths(65) == (57, 70)
     assert not cur.done(10_000, step=99) and cur.done(10_000, step=100)
     with pytest.raises(Exception, match="lr_schedule"):
-        train_mod.Curriculum(TrainConfig(lr_schedule="linear"))
+        Curriculum(TrainConfig(lr_schedule="linear"))
 
 
+@pytest.mark.slow
 @needs_data
 def test_cosine_recipe_resumes_exactly(cache5, tmp_path):
     cfg = dict(TINY, train=dict(TINY["train"], steps=6, lr_schedule="cosine", warmup_steps=2, val_every=3,
@@ -138,7 +142,7 @@ def test_cosine_recipe_resumes_exactly(cache5, tmp_path):
 def test_second_run_on_a_folder_stops_naming_the_holder(cache5, tmp_path, tiny_config_path):
     run = tmp_path / "run"
     run.mkdir()
-    lock = train_mod.hold_run_lock(run)  # this process plays the first run
+    lock = hold_run_lock(run)  # this process plays the first run
     try:
         r = run_cli("train", "--preset", "cpu", "--config", tiny_config_path, "--data", cache5, "--out", run,
                     "--quiet", "--max-steps", "1")
@@ -150,7 +154,16 @@ def test_second_run_on_a_folder_stops_naming_the_holder(cache5, tmp_path, tiny_c
         assert f"pid {os.getpid()}" in err
     finally:
         lock.close()
-    # The first run is gone (its lock file stays behind, unlocked): a new run and --resume go ahead.
+    assert (run / ".lock").is_file()  # the first run is gone; its lock file stays behind, unlocked
+
+
+@pytest.mark.slow
+@needs_data
+def test_a_folder_whose_run_is_gone_trains_and_resumes(cache5, tmp_path, tiny_config_path):
+    """The lock file a finished run leaves behind (unlocked) stops neither a new run nor --resume."""
+    run = tmp_path / "run"
+    run.mkdir()
+    hold_run_lock(run).close()
     assert (run / ".lock").is_file()
     r = run_cli("train", "--preset", "cpu", "--config", tiny_config_path, "--data", cache5, "--out", run,
                 "--quiet", "--max-steps", "1")
@@ -170,7 +183,7 @@ def tiny_config_path(tmp_path):
 
 def test_cosine_can_start_late():
     c = TrainConfig(lr=1e-3, steps=200, lr_schedule="cosine", decay_start=100, lr_final=0.1)
-    cur = train_mod.Curriculum(c)
+    cur = Curriculum(c)
     assert cur.lr(0) == cur.lr(99) == cur.lr(100) == 1e-3
     assert cur.lr(150) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))
     assert cur.lr(200) == pytest.approx(1e-4)
@@ -201,6 +214,7 @@ def test_key_unit_weighs_the_keyframe_loss(N):
     assert float(hundred["total"]) < float(ten["total"])
 
 
+@pytest.mark.slow
 def test_compiled_step_gives_the_eager_loss():
     from keydance.model.compiled import compile_per_frame
 
@@ -234,6 +248,7 @@ def test_compiled_step_gives_the_eager_loss():
     assert torch.allclose(out[0][1], out[1][1], rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 @needs_data
 def test_resume_refuses_data_with_another_split(cache5, tmp_path, tiny_config_path):
     base = ("train", "--preset", "cpu", "--config", tiny_config_path, "--quiet", "--threads", "1")
@@ -245,6 +260,7 @@ def test_resume_refuses_data_with_another_split(cache5, tmp_path, tiny_config_pa
     assert r.returncode == 2 and "split" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+@pytest.mark.slow
 @needs_data
 def test_max_minutes_stops_with_a_resumable_checkpoint(cache5, tmp_path, tiny_config_path):
     """--max-minutes: a budget that is over after the first step stops the run there (not at
@@ -262,6 +278,7 @@ def test_max_minutes_stops_with_a_resumable_checkpoint(cache5, tmp_path, tiny_co
     assert r.returncode == 2 and "--max-minutes" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+@pytest.mark.slow
 @needs_data
 def test_no_compile_overrides_a_resumed_runs_config(cache5, tmp_path, tiny_config_path):
     """A run whose checkpoint asks for train.compile resumes eager with --no-compile, and its later
@@ -280,6 +297,7 @@ def test_no_compile_overrides_a_resumed_runs_config(cache5, tmp_path, tiny_confi
     assert after["step"] == 2 and after["config"]["train"]["compile"] is False
 
 
+@pytest.mark.slow
 @needs_data
 def test_init_from_starts_a_fine_tune_from_the_weights(cache5, tmp_path, tiny_config_path):
     """--init-from: the new run's step count starts at 0, its network starts from the checkpoint's
@@ -309,6 +327,7 @@ def test_init_from_starts_a_fine_tune_from_the_weights(cache5, tmp_path, tiny_co
     assert r.returncode == 2 and "network config" in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 @needs_data
 def test_validation_shared_by_ranks_equals_one_process(cache5, monkeypatch):
     """Under DDP every rank scores every world-th validation window and the per-transition
@@ -316,7 +335,7 @@ def test_validation_shared_by_ranks_equals_one_process(cache5, monkeypatch):
     import torch.distributed as dist
 
     from keydance.data.cache import load_clips
-    from keydance.validation import validate, validation_windows
+    from keydance.training.validation import validate, validation_windows
 
     skel = get_skeleton("melody")
     torch.manual_seed(0)
@@ -419,21 +438,11 @@ def test_control_augmentation_scales_the_factors_of_the_chosen_windows():
     assert out["local"] is batch["local"] and np.array_equal(batch["vfac"], vfac)  # input untouched
     with pytest.raises(KeydanceError, match="vfac_aug"):
         scale_factor_controls(batch, rng, 0.0, (1.0, 1.5))
-    limbs = scale_factor_controls(batch, np.random.default_rng(1), 0.25, (1.2, 1.6), limbs_only=True)
-    assert np.array_equal(limbs["gt_weight"], out["gt_weight"])  # the same windows, the same scales
-    assert np.array_equal(limbs["vfac"][..., 0], vfac[..., 0])  # the trunk's request stays as recorded
-    assert np.array_equal(limbs["vfac"][..., 1:], out["vfac"][..., 1:])
     assert "arrival_weight" not in out
     arrive = scale_factor_controls(batch, np.random.default_rng(1), 0.25, (1.2, 1.6), arrival=5.0)
     assert np.array_equal(arrive["arrival_weight"], np.where(chosen, 5.0, 0.0))
     with pytest.raises(KeydanceError, match="vfac_aug_arrival"):
         scale_factor_controls(batch, rng, 0.25, (1.2, 1.6), arrival=-1.0)
-    assert "vfac_weight" not in out  # weight 1: no key, the plain L_vfac
-    heavy = scale_factor_controls(batch, np.random.default_rng(1), 0.25, (1.2, 1.6), vfac_weight=4.0)
-    assert np.array_equal(heavy["vfac_weight"], np.where(chosen, 4.0, 1.0))
-    assert np.array_equal(heavy["vfac"], out["vfac"])  # the same windows and scales
-    with pytest.raises(KeydanceError, match="vfac_aug_weight must be above 0"):
-        scale_factor_controls(batch, rng, 0.25, (1.2, 1.6), vfac_weight=0.0)
 
 
 def test_arrival_weight_needs_control_augmentation(tmp_path):
@@ -448,14 +457,11 @@ def test_arrival_weight_needs_control_augmentation(tmp_path):
 
 
 @pytest.mark.parametrize("train, match", [
-    ({"vfac_aug_limbs": True}, "vfac_aug_limbs .*needs train.vfac_aug"),
     ({"vfac_aug": 1.5}, r"vfac_aug must be a number in \[0, 1\]"),
     ({"vfac_aug": 0.25, "vfac_aug_scale": [1.6, 1.2]}, "vfac_aug_scale a range"),
     ({"vfac_aug": 0.25, "vfac_aug_scale": [0.0, 1.2]}, r"vfac_aug_scale\[0\] must be a number in"),
     ({"vfac_aug": 0.25, "vfac_aug_arrival": -1.0}, "vfac_aug_arrival must be a number in"),
     ({"vfac_teacher": "t.pt"}, "vfac_teacher qualifies .*needs train.vfac_aug"),
-    ({"vfac_aug_weight": 4.0}, "vfac_aug_weight qualifies .*needs train.vfac_aug"),
-    ({"vfac_aug": 0.25, "vfac_aug_weight": -1.0}, "vfac_aug_weight must be a number in"),
 ])
 def test_bad_control_augmentation_is_refused_at_start_up(tmp_path, train, match):
     """Refused by build_config, naming the config file, not at the first training step."""
@@ -477,7 +483,7 @@ def test_bad_control_augmentation_is_refused_at_start_up(tmp_path, train, match)
     ({"train": {"lr_schedule": 2}}, r"train.lr_schedule must be a string"),
     ({"train": {"vfac_aug_scale": [1.2]}}, r"train.vfac_aug_scale must be a list of 2 values"),
     ({"train": {"vfac_aug_scale": 1.2}}, r"train.vfac_aug_scale must be a list, not 1.2"),
-    ({"train": {"tempo": [1.25, "x"]}}, r"train.tempo\[1\] must be a number, not 'x'"),
+    ({"train": {"val_lengths": [10, "x"]}}, r"train.val_lengths\[1\] must be a whole number, not 'x'"),
     ({"model": {"enc_hidden": [256, 128.5]}}, r"model.enc_hidden\[1\] must be a whole number"),
     ({"train": {"nope": 1}}, r"unknown config key train.nope"),
     ({"source": "other.json"}, r"unknown config key source"),  # where a config came from is not a setting
@@ -497,12 +503,12 @@ def test_config_values_are_taken_as_their_fields_types(tmp_path):
     """A whole number where a float is expected is that float, a list where a tuple is that tuple;
     a config read back from a checkpoint (``to_dict``) is the same config."""
     p = tmp_path / "c.json"
-    p.write_text(json.dumps({"train": {"lr": 1, "vfac_aug": 0.25, "vfac_aug_scale": [1, 2], "tempo": [1.25]},
+    p.write_text(json.dumps({"train": {"lr": 1, "vfac_aug": 0.25, "vfac_aug_scale": [1, 2], "val_lengths": [10, 20]},
                              "model": {"enc_hidden": [64, 32]}}))
     cfg = build_config("cpu", str(p))
     assert cfg.train.lr == 1.0 and isinstance(cfg.train.lr, float)
     assert cfg.train.vfac_aug_scale == (1.0, 2.0) and all(isinstance(x, float) for x in cfg.train.vfac_aug_scale)
-    assert cfg.train.tempo == (1.25,) and cfg.model.enc_hidden == (64, 32)
+    assert cfg.train.val_lengths == (10, 20) and cfg.model.enc_hidden == (64, 32)
     assert type(cfg).from_dict(cfg.to_dict()) == cfg
     assert cfg.source == str(p) and "source" not in cfg.to_dict()  # kept for errors, not saved with the run
 
@@ -552,26 +558,6 @@ def test_control_augmented_windows_are_not_pulled_to_the_recorded_poses():
     assert float(f0["rec"]) == pytest.approx(float(a["rec"]), rel=1e-6)
 
 
-def test_control_augmented_windows_l_vfac_can_weigh_more():
-    """vfac_weight scales each window's L_vfac: all 1 is the plain term; a window weighted k
-    adds k times its own error, and the other terms do not change."""
-    skel, net = _small_net()
-    batch = _random_batch(skel, 4, 9)
-    pred = net(batch)
-    cfg = build_config("cpu").loss
-    plain = compute_losses(pred, batch, net, cfg, batch["bones"])
-    ones = compute_losses(pred, dict(batch, vfac_weight=torch.ones(4)), net, cfg, batch["bones"])
-    assert float(ones["vfac"]) == pytest.approx(float(plain["vfac"]), rel=1e-6)
-    per_window = (((pred["vfac"] - batch["vfac"][:, 1:]) / (cfg.vfac_unit or cfg.length_unit_cm)) ** 2).sum(-1).mean(-1)
-    w = torch.tensor([1.0, 4.0, 1.0, 1.0])
-    heavy = compute_losses(pred, dict(batch, vfac_weight=w), net, cfg, batch["bones"])
-    assert float(heavy["vfac"]) == pytest.approx(float((per_window * w).mean()), rel=1e-5)
-    assert float(heavy["vfac"]) > float(plain["vfac"])
-    assert all(float(heavy[k]) == pytest.approx(float(plain[k]), rel=1e-6) for k in ("rec", "con", "root", "key"))
-    assert float(heavy["total"] - plain["total"]) == pytest.approx(
-        cfg.w_vfac * float(heavy["vfac"] - plain["vfac"]), rel=1e-3)
-
-
 def trained_and_resumed_exactly(config, data, tmp_path) -> dict:
     """Train ``config`` 4 steps in one run (tmp_path/a) and 2 + 2 with --resume (tmp_path/b);
     assert both end on the same weights; return the first run's last checkpoint."""
@@ -585,6 +571,7 @@ def trained_and_resumed_exactly(config, data, tmp_path) -> dict:
     return a
 
 
+@pytest.mark.slow
 @needs_data
 def test_control_augmented_training_runs_and_resumes_exactly(cache5, tmp_path, tiny_config_path):
     cfg = dict(TINY, train=dict(TINY["train"], vfac_aug=0.5, vfac_aug_scale=[1.1, 1.5]))
@@ -597,38 +584,6 @@ def test_control_augmented_training_runs_and_resumes_exactly(cache5, tmp_path, t
                    "--data", cache5, "--out", plain, "--max-steps", "4").returncode == 0
     c = load_checkpoint(plain / "checkpoint-last.pt")
     assert any(not torch.equal(a["model"][k], c["model"][k]) for k in a["model"])  # the augmentation did something
-
-
-@needs_data
-def test_a_fine_tune_of_one_part_moves_that_part_only_and_resumes_exactly(cache5, tmp_path, tiny_config_path):
-    """train.trainable: from --init-from weights, only the named modules' weights change (the
-    normalisation statistics and every other weight are the start's, bit for bit), and the run
-    resumes exactly."""
-    base = ("train", "--preset", "cpu", "--config", tiny_config_path, "--quiet", "--threads", "1", "--data", cache5)
-    assert run_cli(*base, "--out", tmp_path / "start", "--max-steps", "2").returncode == 0
-    start_path = tmp_path / "start" / "checkpoint-last.pt"
-    cfg = dict(TINY, train=dict(TINY["train"], trainable=["velocity_factor_controller"], init_from=str(start_path),
-                                lr=3e-3))
-    p = tmp_path / "part.json"
-    p.write_text(json.dumps(cfg))
-    a = trained_and_resumed_exactly(p, cache5, tmp_path)
-    start = load_checkpoint(start_path)
-    changed = {k for k in start["model"] if not torch.equal(start["model"][k], a["model"][k])}
-    assert changed and all(k.startswith("velocity_factor_controller.") for k in changed), sorted(changed)[:5]
-    # the optimiser holds the trainable weights only
-    n_trainable = sum(1 for k in start["model"] if k.startswith("velocity_factor_controller.")
-                      and start["model"][k].dtype.is_floating_point and not k.endswith(("_mean", "_std")))
-    assert len(a["optimizer"]["state"]) == n_trainable
-
-
-def test_a_trainable_name_that_is_no_part_of_the_network_is_refused(cache5, tmp_path):
-    p = tmp_path / "typo.json"
-    p.write_text(json.dumps(dict(TINY, train=dict(TINY["train"], trainable=["velocity_factor_controler"]))))
-    r = run_cli("train", "--preset", "cpu", "--config", p, "--quiet", "--threads", "1", "--data", cache5,
-                "--out", tmp_path / "run", "--max-steps", "1")
-    assert r.returncode == 2 and "velocity_factor_controler" in r.stderr, r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1 and "velocity_factor_controller" in r.stderr
-    assert "typo.json" in r.stderr, r.stderr  # the file the name came from
 
 
 @needs_data
@@ -658,6 +613,7 @@ def test_fast_windows_are_the_recordings_whose_parts_outrun_their_path(cache5, p
     assert not np.array_equal(other["local"], fast["local"])  # the two pools are told apart
 
 
+@pytest.mark.slow
 @needs_data
 def test_fast_limb_training_runs_resumes_exactly_and_differs(cache5, tmp_path, tiny_config_path):
     p = tmp_path / "fast.json"
@@ -670,11 +626,48 @@ def test_fast_limb_training_runs_resumes_exactly_and_differs(cache5, tmp_path, t
     assert any(not torch.equal(a["model"][k], c["model"][k]) for k in a["model"])
 
 
-@pytest.mark.parametrize("train", [dict(fast_share=1.5), dict(fast_share=0.5, fast_top=0.0),
-                                   dict(fast_share=0.5, fast_parts="arms")])
+@pytest.mark.parametrize("train", [dict(fast_share=1.5), dict(fast_share=0.5, fast_top=0.0)])
 def test_bad_fast_limb_settings_are_refused_naming_the_file(tmp_path, train):
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"train": train}))
     with pytest.raises(KeydanceError, match="fast_share|fast_parts|fast_top") as err:
         build_config("cpu", str(p))
     assert str(p) in str(err.value)
+
+
+@needs_data
+def test_the_shipped_recipes_switches_train_a_step(cache5, tmp_path):
+    """The quick smoke test of the shipped melody recipe's settings (its stage 4: control
+    augmentation with the keyframe k2 kept, fast-limb windows, no key loss, the interpolation
+    prior, a cosine schedule) for one step; the slow tests check that such runs resume exactly."""
+    cfg = build_config("cpu", ablation="no_key_loss")
+    apply_overrides(cfg, TINY)
+    apply_overrides(cfg, {"train": {"vfac_aug": 0.5, "vfac_aug_scale": [1.2, 1.8], "vfac_aug_arrival": 25.0,
+                                    "fast_share": 0.5, "fast_top": 0.25, "steps": 2, "lr_schedule": "cosine",
+                                    "warmup_steps": 1}, "model": {"interp_prior": True}, "loss": {"vfac_unit": 1.0}})
+    summary = training_loop.train(cfg, [str(cache5)], str(tmp_path / "run"), progress=False)
+    ck = load_checkpoint(tmp_path / "run" / "checkpoint-last.pt")
+    assert summary["step"] == ck["step"] == 2 and ck["config"]["train"]["vfac_aug"] == 0.5
+    assert all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+
+
+def test_a_saved_config_with_retired_settings_loads_but_does_not_resume(tmp_path):
+    """Checkpoints saved before a setting was retired (``config.RETIRED``) still load; a run that
+    had one on is not resumed (it would not continue exactly)."""
+    from keydance.checkpoint import save_checkpoint
+    from keydance.features import FEATURE_VERSION
+    from keydance.model.config import RunConfig, retired_settings
+    from keydance.training.distributed import Distributed
+    from keydance.training.runs import open_run
+
+    d = build_config("cpu").to_dict()
+    d["train"].update(tempo=[], trainable=[], vfac_aug_limbs=False, vfac_aug_weight=1.0, fast_parts="limbs")
+    assert RunConfig.from_dict(d) == build_config("cpu") and retired_settings(d) == []
+    d["train"]["tempo"] = [1.25]
+    assert retired_settings(d) == ["train.tempo"] and RunConfig.from_dict(d) == build_config("cpu")
+    run = tmp_path / "run"
+    run.mkdir()
+    save_checkpoint({"model": {}, "config": d, "skeleton": {}, "feature_version": FEATURE_VERSION},
+                    run / "checkpoint-last.pt")
+    with pytest.raises(KeydanceError, match="trained with train.tempo"):
+        open_run(str(run), True, Distributed(1, 0, torch.device("cpu")))

@@ -30,7 +30,6 @@ def _warnings_to_stderr():
 def _synthesize(args) -> None:
     from pathlib import Path
 
-    import keydance.baselines  # noqa: F401  (registers the RMI family: its checkpoints load too)
     from keydance.errors import KeydanceError, staged_writes
     from keydance.outputs import check_new_folder, check_outputs
     from keydance.render.previews import write_previews
@@ -68,10 +67,10 @@ def _synthesize(args) -> None:
         if mp4_writer_available() is None:
             raise KeydanceError("--mp4 needs the imageio-ffmpeg package (pip install imageio-ffmpeg) or an ffmpeg "
                                 "program on PATH; use --gif instead", args.mp4)
-    _, skel, ck = load_model(args.checkpoint)
+    model = load_model(args.checkpoint)  # built once: synthesize takes it as it is
     with _warnings_to_stderr():
-        result = synthesize(ck, keys, args.lengths, trajectory=args.trajectory, velocity_scale=args.velocity_scale,
-                            part_scale=part_scale, velocity_curve=args.velocity_curve, part_factors=part_factors,
+        result = synthesize(model, keys, args.lengths, trajectory=args.trajectory,
+                            velocity_scale=args.velocity_scale, part_scale=part_scale, velocity_curve=args.velocity_curve, part_factors=part_factors,
                             foot_lock=args.foot_lock, variants=args.variants, seed=args.seed, device=args.device,
                             follow=not args.no_follow)
     try:

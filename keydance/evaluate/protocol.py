@@ -152,7 +152,6 @@ def predict_fn_for(method: str, checkpoint: str | os.PathLike | None = None, fol
         return predict, None
     if checkpoint is None:
         raise KeydanceError(f"--method {method} needs --checkpoint")
-    import keydance.baselines  # noqa: F401  (registers the RMI family for build_model)
     from keydance.checkpoint import build_model, load_checkpoint
 
     ck = load_checkpoint(checkpoint)

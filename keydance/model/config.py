@@ -18,7 +18,6 @@ from pathlib import Path
 from keydance.data.augment import check_control_augmentation
 from keydance.errors import KeydanceError
 from keydance.settings import SEED, Range
-from keydance.skeleton import PART_GROUPS
 
 ABLATIONS = ("one_lstm", "condition_fc", "one_decoder", "no_vfac", "no_key_loss")
 
@@ -91,37 +90,26 @@ class TrainConfig:
     ss_decay: float = 0.9  # scheduled sampling: beta = ss_decay ** epoch
     ss_min: float = 0.0
     mirror: bool = True
-    tempo: tuple[float, ...] = ()  # extra copies of every training clip played this much faster
     # Control augmentation (keydance.data.augment.scale_factor_controls): this share of every
     # batch asks for its velocity factors times a scale drawn from vfac_aug_scale, trained on
     # the losses that need no ground-truth in-between poses. 0 = off (the paper's training).
     vfac_aug: float = 0.0
     vfac_aug_scale: tuple[float, float] = (1.0, 1.6)
-    vfac_aug_limbs: bool = False  # scale the four limbs' factors only, the trunk's left as recorded
     # The control-augmented windows' last frame is the keyframe k2, a given pose: its pose and
     # contact reconstruction stays, weighted as this many recorded frames (0 = dropped with the
     # in-between frames). Under no_key_loss nothing else pulls those windows towards k2.
     vfac_aug_arrival: float = 0.0
-    # The control-augmented windows' L_vfac, the one term that asks them to meet the scaled
-    # request, weighted this many times a recorded window's (1 = the same weight). It gives the
-    # request more pull without dropping the pose terms of more windows, as a larger share would.
-    vfac_aug_weight: float = 1.0
     # A checkpoint whose network, followed by the following step, gives the control-augmented
-    # windows pose targets that meet their scaled request (keydance.distil), so they keep their
+    # windows pose targets that meet their scaled request (keydance.training.distil), so they keep their
     # whole L_rec (vfac_aug_arrival then weighs their keyframe k2 as that many frames more);
     # "" = none (the windows drop their pose terms).
     vfac_teacher: str = ""
     # Fast-limb windows: this share of every batch is drawn from the fast_top share of the
-    # training windows whose fast_parts ("limbs": the four together; "trunk") move fastest for
-    # their root's travel (keydance.data.windows.part_ratios): recorded motion, so nothing is
-    # dropped from the loss. 0 = off (the paper's uniform draw).
+    # training windows whose four limbs move fastest for their root's travel
+    # (keydance.data.windows.part_ratios): recorded motion, so nothing is dropped from the loss.
+    # 0 = off (the paper's uniform draw).
     fast_share: float = 0.0
     fast_top: float = 0.2
-    fast_parts: str = "limbs"
-    # The network's parts that train (names of its top-level modules, e.g.
-    # "velocity_factor_controller"); every other weight stays as the run started (a fine-tune
-    # of one pathway; keydance.train.freeze_except). () = all of them (the paper's training).
-    trainable: tuple[str, ...] = ()
     val_lengths: tuple[int, ...] = (10, 30, 50)
     val_stride: int = 25
     val_max_windows: int = 256
@@ -134,6 +122,33 @@ class TrainConfig:
     # A checkpoint whose weights (and normalisation statistics) a new run starts from, with a
     # fresh optimiser and step count: a fine-tune. Its network config and split must be the run's.
     init_from: str = ""
+
+
+#: Settings this keydance no longer has, with the value that meant "off". A saved config (a
+#: checkpoint's) may still carry them: ``from_dict`` drops them, and ``retired_settings`` names
+#: those a run had on (such a run cannot be resumed exactly).
+RETIRED = {"train": {"tempo": (), "vfac_aug_limbs": False, "vfac_aug_weight": 1.0, "fast_parts": "limbs",
+                     "trainable": ()}}
+
+
+def retired_settings(d: dict) -> list[str]:
+    """The retired settings (``RETIRED``) that a saved config dict has on."""
+    on = []
+    for section, off in RETIRED.items():
+        for key, default in off.items():
+            value = (d.get(section) or {}).get(key, default)
+            if (tuple(value) if isinstance(value, (list, tuple)) else value) != default:
+                on.append(f"{section}.{key}")
+    return on
+
+
+def without_retired(d: dict) -> dict:
+    """A saved config dict without its retired settings (``RETIRED``)."""
+    d = dict(d)
+    for section, off in RETIRED.items():
+        if isinstance(d.get(section), dict):
+            d[section] = {k: v for k, v in d[section].items() if k not in off}
+    return d
 
 
 #: the metadata of a config field that is no setting: a config file cannot set it
@@ -159,7 +174,7 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     ablation: str | None = None
     #: the config file the overrides came from, for errors that can only be found later (a
-    #: ``train.trainable`` name is checked once the network is built)
+    #: teacher passed to training is checked against ``train.vfac_teacher``)
     source: str | None = field(default=None, compare=False, repr=False, metadata=NOT_A_SETTING)
 
     def to_dict(self) -> dict:
@@ -167,8 +182,9 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> RunConfig:
+        """A saved config (``to_dict``'s, a checkpoint's), less any retired setting."""
         cfg = cls()
-        apply_overrides(cfg, d)
+        apply_overrides(cfg, without_retired(d))
         return cfg
 
 
@@ -254,9 +270,9 @@ CONFIG_RANGES: dict[str, Range] = {
     "train.min_len_every": _EVERY, "train.max_len_stop": _LENGTH, "train.batches_per_epoch": _STEPS,
     "train.steps": _STEPS, "train.warmup_steps": _STEPS, "train.lr_final": _SHARE, "train.decay_start": _STEPS,
     "train.window_stride": Range(1, 10000, integer=True), "train.ss_decay": _SHARE, "train.ss_min": _SHARE,
-    "train.tempo": Range(0, 10, lo_open=True), "train.vfac_aug": _SHARE,
+    "train.vfac_aug": _SHARE,
     "train.vfac_aug_scale": Range(0, 100, lo_open=True), "train.vfac_aug_arrival": Range(0, 1e4),
-    "train.vfac_aug_weight": Range(0, 1e4, lo_open=True), "train.fast_share": _SHARE,
+    "train.fast_share": _SHARE,
     "train.fast_top": Range(0, 1, lo_open=True), "train.val_lengths": _LENGTH,
     "train.val_stride": Range(1, 10**6, integer=True), "train.val_max_windows": Range(1, 10**7, integer=True),
     "train.val_every": _STEPS, "train.log_every": _EVERY, "train.checkpoint_every": _EVERY,
@@ -340,15 +356,12 @@ def build_config(preset_name: str, config_file: str | None = None, ablation: str
     if seed is not None:
         cfg.train.seed = seed
     tc = cfg.train
-    check_control_augmentation(tc.vfac_aug, tc.vfac_aug_scale, tc.vfac_aug_arrival, tc.vfac_aug_limbs, config_file,
-                               teacher=tc.vfac_teacher, vfac_weight=tc.vfac_aug_weight)
+    check_control_augmentation(tc.vfac_aug, tc.vfac_aug_scale, tc.vfac_aug_arrival, config_file,
+                               teacher=tc.vfac_teacher)
     if not 0.0 <= tc.fast_share <= 1.0 or not 0.0 < tc.fast_top <= 1.0:
         raise KeydanceError(f"train.fast_share must be in 0..1 and train.fast_top in (0, 1], not {tc.fast_share} "
                             f"and {tc.fast_top}", config_file)
     if tc.min_len_start > tc.max_len_start:
         raise KeydanceError(f"train.min_len_start ({tc.min_len_start}) must be at most train.max_len_start "
                             f"({tc.max_len_start})", config_file)
-    if tc.fast_parts not in PART_GROUPS:
-        raise KeydanceError(f"train.fast_parts must be one of {', '.join(PART_GROUPS)}, not {tc.fast_parts!r}",
-                            config_file)
     return cfg

@@ -346,77 +346,9 @@ def scale_factors(base: np.ndarray, velocity_scale: float = 1.0,
 CHECK_WINDOW = 7
 
 
-def _window_mean(x: np.ndarray, n: int = CHECK_WINDOW) -> np.ndarray:
+def window_mean(x: np.ndarray, n: int = CHECK_WINDOW) -> np.ndarray:
     """(T, D) -> (T - n + 1, D) moving mean (the whole mean when T < n)."""
     if len(x) < n:
         return x.mean(axis=0, keepdims=True)
     c = np.cumsum(np.concatenate([np.zeros((1,) + x.shape[1:]), x]), axis=0)
     return (c[n:] - c[:-n]) / n
-
-
-def check_ranges(trajectory: np.ndarray, factors: np.ndarray, stats: Mapping) -> list[str]:
-    """Warnings (also issued as ``ControlWarning``) for controls outside the training data's range.
-
-    trajectory: (T, 3) cm; factors: (T, 5) cm/frame (frame 0 is not a control); stats: the
-    checkpoint's ``data_stats``. Root speed (horizontal) and factors are compared as
-    ``CHECK_WINDOW``-frame means against the training data's 99th percentiles, the root height
-    frame by frame against the training range.
-    """
-    msgs = []
-    if len(trajectory) >= 2 and "root_speed_p99" in stats:
-        speed = _window_mean(np.linalg.norm(np.diff(trajectory[:, [0, 2]], axis=0), axis=-1)[:, None])[:, 0]
-        lim = float(stats["root_speed_p99"])
-        if speed.max() > lim:
-            t = int(speed.argmax()) + 1 + min(CHECK_WINDOW, len(trajectory) - 1) // 2
-            msgs.append(f"root speed reaches {speed.max():.2f} cm/frame around frame {t}, {speed.max() - lim:.2f} "
-                        f"above the training data's 99th percentile {lim:.2f} cm/frame")
-    if "root_height_range" in stats:
-        lo, hi = (float(v) for v in stats["root_height_range"])
-        y = trajectory[:, 1]
-        if y.max() > hi:
-            msgs.append(f"root height reaches {y.max():.1f} cm at frame {int(y.argmax())}, {y.max() - hi:.1f} cm above "
-                        f"the training range {lo:.1f}..{hi:.1f} cm")
-        if y.min() < lo:
-            msgs.append(f"root height drops to {y.min():.1f} cm at frame {int(y.argmin())}, {lo - y.min():.1f} cm "
-                        f"below the training range {lo:.1f}..{hi:.1f} cm")
-    if "velocity_factor_p99" in stats and len(factors) >= 2:
-        p99 = np.asarray(stats["velocity_factor_p99"], float)
-        top = _window_mean(factors[1:]).max(axis=0)
-        for i, part in enumerate(PART_NAMES):
-            if top[i] > p99[i]:
-                msgs.append(f"velocity factor of {part} reaches {top[i]:.2f} cm/frame, {top[i] - p99[i]:.2f} "
-                            f"({100 * (top[i] / p99[i] - 1):.0f}%) above the training data's 99th percentile "
-                            f"{p99[i]:.2f}")
-    for m in msgs:
-        warn(m)
-    return msgs
-
-
-# ----------------------------------------------------------------------------- variants
-
-#: How far ``perturb`` moves the controls of each extra candidate.
-VARIANT_LATERAL_CM = 20.0
-VARIANT_FACTOR_FRACTION = 0.25
-
-
-def perturb(trajectory: np.ndarray, factors: np.ndarray, key_frames: np.ndarray, key_facing: np.ndarray,
-            rng: np.random.Generator, lateral_cm: float = VARIANT_LATERAL_CM,
-            factor_fraction: float = VARIANT_FACTOR_FRACTION) -> tuple[np.ndarray, np.ndarray]:
-    """One candidate's controls: per segment, the path bent sideways by a smooth sin-shaped
-    offset of up to ``lateral_cm`` (zero at the keyframes), and each part's factors times
-    1 + U(-factor_fraction, factor_fraction)."""
-    traj = np.array(trajectory, dtype=float, copy=True)
-    fac = np.array(factors, dtype=float, copy=True)
-    for i in range(len(key_frames) - 1):
-        f0, f1 = int(key_frames[i]), int(key_frames[i + 1])
-        a = np.arange(f1 - f0 + 1) / (f1 - f0)
-        chord = traj[f1, [0, 2]] - traj[f0, [0, 2]]
-        if np.linalg.norm(chord) < 1.0:
-            chord = np.array([np.sin(key_facing[i]), np.cos(key_facing[i])])
-        side = paths.left_of(chord)
-        off = rng.uniform(-lateral_cm, lateral_cm) * np.sin(np.pi * a)
-        traj[f0:f1 + 1, 0] += off * side[0]
-        traj[f0:f1 + 1, 2] += off * side[1]
-        fac[f0 + 1:f1 + 1] *= 1 + rng.uniform(-factor_fraction, factor_fraction, size=5)
-    return traj, fac
-

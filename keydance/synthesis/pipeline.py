@@ -22,6 +22,7 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -30,7 +31,8 @@ from keydance.features import facing_angle
 from keydance.kinematics import foot_contacts, foot_skating, velocities, velocity_factors
 from keydance.motion import Motion
 from keydance.skeleton import NUM_PARTS, PART_NAMES, Skeleton
-from keydance.synthesis import controls, ik
+from keydance.synthesis import controls, ik, ranges
+from keydance.synthesis import variants as variants_
 from keydance.synthesis.export import export_motion, rig_from_keyframes, save_candidate
 from keydance.synthesis.keyframes import Keyframe, clip_controls, normalise_keyframes
 
@@ -116,24 +118,36 @@ class Synthesis:
 
 # ----------------------------------------------------------------------------- the steps
 
-def load_model(checkpoint) -> tuple[object, Skeleton, dict]:
-    """(net, skeleton, checkpoint dict) from a path or an already loaded checkpoint dict."""
+class LoadedModel(NamedTuple):
+    """A checkpoint's network, built once: what ``synthesize`` takes to skip loading it again."""
+
+    net: object  # the family's network, in eval mode
+    skeleton: Skeleton
+    checkpoint: dict  # the loaded checkpoint (its data statistics pick the default controls)
+
+
+def load_model(checkpoint) -> LoadedModel:
+    """(net, skeleton, checkpoint dict) from a path or an already loaded checkpoint dict; a
+    ``LoadedModel`` is returned as it is (its network is not built again)."""
+    if isinstance(checkpoint, LoadedModel):
+        return checkpoint
     from keydance.checkpoint import build_model, load_checkpoint
 
     ck = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint)
     net, _, skeleton = build_model(ck)
-    return net, skeleton, ck
+    return LoadedModel(net, skeleton, ck)
 
 
 def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajectory: str | None = None,
                velocity_scale: float = 1.0, part_scale: Mapping[str, float] | None = None,
                velocity_curve: str | os.PathLike | None = None, part_factors: Mapping[str, float] | None = None,
                foot_lock: bool = False, variants: int = 1, seed: int = 0, fps: float | None = None,
-               device: str = "cpu", lateral_cm: float = controls.VARIANT_LATERAL_CM,
-               factor_fraction: float = controls.VARIANT_FACTOR_FRACTION, follow: bool = True) -> Synthesis:
+               device: str = "cpu", lateral_cm: float = variants_.VARIANT_LATERAL_CM,
+               factor_fraction: float = variants_.VARIANT_FACTOR_FRACTION, follow: bool = True) -> Synthesis:
     """Generate a dance through ``keyframes``.
 
-    checkpoint: a .pt path or a loaded checkpoint dict.
+    checkpoint: a .pt path, a loaded checkpoint dict, or a ``LoadedModel`` (``load_model``'s:
+        its network is used as it is, so a caller that loaded it builds it once).
     keyframes: K >= 2 of: (J, 3) global cm poses in the checkpoint skeleton's joint order,
         (Motion, frame) or (path, frame) pairs, or "CLIP@FRAME" strings.
     lengths: K-1 frame counts between consecutive keyframes, 5..400 each.
@@ -154,34 +168,23 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     Controls outside the training data's range issue ``controls.ControlWarning`` (also listed
     in ``Synthesis.warnings``); bad input raises ``KeydanceError``.
     """
-    if isinstance(variants, bool) or not isinstance(variants, (int, np.integer)) or variants < 1:
-        raise KeydanceError(f"variants must be a whole number of at least 1, got {variants!r}")
-    if variants > MAX_VARIANTS:
-        raise KeydanceError(f"variants {variants} is more than {MAX_VARIANTS}; generate in several calls")
+    _check_variants(variants)
     net, skel, ck = load_model(checkpoint)
     net.to(device)
     keys = normalise_keyframes(keyframes, skel)
     key_frames = controls.key_frames_of(lengths, len(keys))
     lengths = [int(n) for n in lengths]
-    T = int(key_frames[-1]) + 1
     stats = ck.get("data_stats", {})
     if fps is None:
         fps = next((k.motion.fps for k in keys if k.motion is not None), DEFAULT_FPS.get(skel.name, FALLBACK_FPS))
 
-    poses = np.stack([k.pose for k in keys])  # (K, J, 3)
-    key_roots = poses[:, skel.root_index]
-    key_facing = facing_angle(poses, skel)
-    clip_path, clip_factors = clip_controls(keys, key_frames, lengths, skel)
-    path, spec = controls.make_trajectory(trajectory, key_roots, key_frames, key_facing, clip_path)
-    path[key_frames] = key_roots  # the keyframes' roots are where the path must pass
-    factors = _target_factors(clip_factors, stats, T, part_factors, velocity_curve, velocity_scale, part_scale)
-    messages = controls.check_ranges(path, factors, stats)
-
+    key_facing = facing_angle(np.stack([k.pose for k in keys]), skel)
+    path, spec, factors = _controls(keys, key_frames, lengths, skel, key_facing, trajectory, stats,
+                                    (part_factors, velocity_curve, velocity_scale, part_scale))
+    messages = ranges.check_ranges(path, factors, stats)
     rng = np.random.default_rng(seed)
-    plans = [(path, factors)]
-    for _ in range(variants - 1):
-        plans.append(controls.perturb(path, factors, key_frames, key_facing, rng, lateral_cm, factor_fraction))
-
+    plans = [(path, factors)] + [variants_.perturb(path, factors, key_frames, key_facing, rng, lateral_cm,
+                                                   factor_fraction) for _ in range(variants - 1)]
     raw = _generate(net, skel, keys, key_frames, plans, device, follow)
     _require_finite(raw, "the network's output")
     rig, reference = rig_from_keyframes(keys, skel, key_frames, fps)
@@ -246,6 +249,26 @@ def _generate(net, skel: Skeleton, keys: list[Keyframe], key_frames: np.ndarray,
         pos[key_frames] = np.stack([k.pose for k in keys])
         out.append(pos)
     return out
+
+
+def _controls(keys: list[Keyframe], key_frames: np.ndarray, lengths: list[int], skel: Skeleton,
+              key_facing: np.ndarray, trajectory: str | None, stats: Mapping, factor_options: tuple):
+    """(root path (T, 3), its resolved spec, target factors (T, 5)) of a request: the trajectory
+    through the keyframes' roots, and the factors of ``_target_factors`` (``factor_options``:
+    part_factors, velocity_curve, velocity_scale, part_scale)."""
+    key_roots = np.stack([k.pose for k in keys])[:, skel.root_index]
+    clip_path, clip_factors = clip_controls(keys, key_frames, lengths, skel)
+    path, spec = controls.make_trajectory(trajectory, key_roots, key_frames, key_facing, clip_path)
+    path[key_frames] = key_roots  # the keyframes' roots are where the path must pass
+    factors = _target_factors(clip_factors, stats, int(key_frames[-1]) + 1, *factor_options)
+    return path, spec, factors
+
+
+def _check_variants(variants) -> None:
+    if isinstance(variants, bool) or not isinstance(variants, (int, np.integer)) or variants < 1:
+        raise KeydanceError(f"variants must be a whole number of at least 1, got {variants!r}")
+    if variants > MAX_VARIANTS:
+        raise KeydanceError(f"variants {variants} is more than {MAX_VARIANTS}; generate in several calls")
 
 
 def _post_process(raw: np.ndarray, traj: np.ndarray, fac: np.ndarray, key_frames: np.ndarray, skel: Skeleton,

@@ -3,9 +3,7 @@
 L = 0.3 L_rec + 0.2 L_con + 0.15 L_root + 0.2 L_key + 0.15 L_vfac, L_con = L_bone +
 L_contact + L_velocity. L_rec is the MSE of z-scored quantities (each group by the model's
 normalisation statistics); the geometric terms are in units of ``length_unit_cm``.
-
-Also registers the paper's network as the model family "keydance" (``keydance.model.registry``):
-these losses are the last of its ingredients.
+``keydance_losses`` is the "keydance" model family's loss (``keydance.model.family``).
 """
 
 from __future__ import annotations
@@ -14,7 +12,6 @@ import torch
 
 from keydance.model.config import LossConfig, RunConfig
 from keydance.model.network import KeydanceNet
-from keydance.model.registry import DEFAULT_KIND, ModelFamily, register
 
 
 def _mse_over_frames(x: torch.Tensor) -> torch.Tensor:
@@ -28,9 +25,28 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
     Returns a dict of scalar tensors: rec, bone, contact, velocity, con, root, key, vfac, total.
     """
     u = cfg.length_unit_cm
+    rec = _reconstruction(pred, batch, model)
+    pos = pred["positions"] / u  # (B, N, J, 3)
+    bone, contact, velocity = _consistency(pred, batch, model, pos, bones, u)
+    con = bone + contact + velocity
+    # --- root smoothness ---
+    root_seq = torch.cat([batch["root"][:, :1], pred["root"]], 1) / u
+    fac_seq = torch.cat([batch["facing"][:, :1], pred["facing"]], 1)
+    root = (torch.diff(root_seq, dim=1) ** 2).sum(-1).mean() + (torch.diff(fac_seq, dim=1) ** 2).mean()
+    key = _key(pred, batch, cfg, pos)
+    # --- velocity factors of the predicted motion against the given ones ---
+    vfac = (((pred["vfac"] - batch["vfac"][:, 1:]) / (cfg.vfac_unit or u)) ** 2).sum(-1).mean()
+    total = cfg.w_rec * rec + cfg.w_con * con + cfg.w_root * root + cfg.w_vfac * vfac
+    if use_key:
+        total = total + cfg.w_key * key
+    return {"total": total, "rec": rec, "con": con, "bone": bone, "contact": contact, "velocity": velocity,
+            "root": root, "key": key, "vfac": vfac}
+
+
+def _reconstruction(pred: dict, batch: dict, model) -> torch.Tensor:
+    """L_rec: the MSE of the z-scored pose, root, facing, contacts and velocities of frames 1..N."""
     gt = {k: batch[k][:, 1:] for k in ("local", "root", "facing", "contacts", "vel")}
     N = gt["root"].shape[1]
-    # --- reconstruction (z-scored) ---
     # 0.1: the root error is scaled by droot_std, the spread of one frame's root step rather than
     # of root positions, so its z-score can run far above the other groups'; 0.1 keeps it from
     # swamping L_rec. 0.5: the (cos, sin) error summed over its two components, halved to their
@@ -48,7 +64,7 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
         if "arrival_weight" in batch:
             wf = torch.cat([wf[:, :-1], wf[:, -1:] + batch["arrival_weight"][:, None]], 1)
         local, contacts, vel = local * wf, contacts * wf, vel * w
-    rec = (
+    return (
         local
         + (((pred["root"] - gt["root"]) / model.droot_std) ** 2).mean(-1) * 0.1
         + ((torch.cos(pred["facing"]) - torch.cos(gt["facing"])) ** 2 + (torch.sin(pred["facing"])
@@ -56,8 +72,11 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
         + contacts
         + vel
     ).mean()
-    pos = pred["positions"] / u  # (B, N, J, 3)
-    # --- consistency ---
+
+
+def _consistency(pred: dict, batch: dict, model, pos: torch.Tensor, bones, u: float):
+    """(L_bone, L_contact, L_velocity): bone lengths against the clip's, planted feet that move,
+    predicted velocities against the positions' own differences (from keyframe k1)."""
     b = bones
     child, parent = model.bone_index[:, 0], model.bone_index[:, 1]
     length = torch.sqrt(((pos[:, :, child] - pos[:, :, parent]) ** 2).sum(-1) + 1e-8)
@@ -67,12 +86,13 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
     key0 = model.to_global(batch["local"][:, 0], batch["root"][:, 0], batch["facing"][:, 0])[:, None] / u
     diffs = torch.diff(torch.cat([key0, pos], 1), dim=1)
     velocity = _mse_over_frames((pred["vel"] / u - diffs) ** 2)
-    con = bone + contact + velocity
-    # --- root smoothness ---
-    root_seq = torch.cat([batch["root"][:, :1], pred["root"]], 1) / u
-    fac_seq = torch.cat([batch["facing"][:, :1], pred["facing"]], 1)
-    root = (torch.diff(root_seq, dim=1) ** 2).sum(-1).mean() + (torch.diff(fac_seq, dim=1) ** 2).mean()
-    # --- keyframes: p_t = {p^r, p^b} against the keyframes' ---
+    return bone, contact, velocity
+
+
+def _key(pred: dict, batch: dict, cfg: LossConfig, pos: torch.Tensor) -> torch.Tensor:
+    """L_key: p_t = {p^r, p^b} of the frames near each keyframe against that keyframe's."""
+    u = cfg.length_unit_cm
+    N = pred["root"].shape[1]
     m = cfg.key_frames
 
     def p_of(local, root_):
@@ -93,27 +113,9 @@ def compute_losses(pred: dict, batch: dict, model, cfg: LossConfig, bones, use_k
         key = ((1 - w) * e1 + w * e2).mean()
     if cfg.key_unit:
         key = key * (u / cfg.key_unit) ** 2
-    # --- velocity factors of the predicted motion against the given ones ---
-    vfac = (((pred["vfac"] - batch["vfac"][:, 1:]) / (cfg.vfac_unit or u)) ** 2).sum(-1).mean(-1)  # (B,)
-    if "vfac_weight" in batch:  # control-augmented windows weighed more (scale_factor_controls)
-        vfac = vfac * batch["vfac_weight"]
-    vfac = vfac.mean()
-    total = cfg.w_rec * rec + cfg.w_con * con + cfg.w_root * root + cfg.w_vfac * vfac
-    if use_key:
-        total = total + cfg.w_key * key
-    return {"total": total, "rec": rec, "con": con, "bone": bone, "contact": contact, "velocity": velocity,
-            "root": root, "key": key, "vfac": vfac}
+    return key
 
 
-def _keydance_losses(pred: dict, batch: dict, net: KeydanceNet, cfg: RunConfig) -> dict:
+def keydance_losses(pred: dict, batch: dict, net: KeydanceNet, cfg: RunConfig) -> dict:
+    """The losses of a batch under a run's config (the key loss off under ``no_key_loss``)."""
     return compute_losses(pred, batch, net, cfg.loss, batch["bones"], use_key=not cfg.train.no_key_loss)
-
-
-KEYDANCE = register(ModelFamily(
-    kind=DEFAULT_KIND,
-    config_from_dict=RunConfig.from_dict,
-    build_net=lambda cfg, skel: KeydanceNet(cfg.model, skel),
-    optimizer=lambda params, cfg: torch.optim.Adam(params, lr=cfg.train.lr),
-    losses=_keydance_losses,
-    beta=lambda cfg, cur, epoch: cur.beta(epoch),
-))

@@ -8,6 +8,9 @@ request, lands on its keyframes the way inference does (``keydance.synthesis.inf
 the following step (``keydance.synthesis.follow``) makes that motion meet the request. The
 result's pose, facing, contacts and velocities become the window's targets, so its whole L_rec
 stays: the student learns to do by itself what the teacher needs the following step for.
+
+``keydance train`` builds it when the config asks for ``train.vfac_teacher`` and passes it to
+``keydance.training.loop.train``, which never imports this package.
 """
 
 from __future__ import annotations
@@ -29,20 +32,26 @@ TARGETS = ("local", "facing", "contacts", "vel")
 class FollowTeacher:
     """A frozen network plus the following step, giving control-augmented windows their targets."""
 
-    def __init__(self, path: str, skeleton: Skeleton, device="cpu"):
+    def __init__(self, path: str, skeleton: Skeleton | None = None, device="cpu"):
         #: the file's SHA-256, kept in the run's checkpoints: a resume with another teacher
-        #: behind the same path would not be exact (``check_resumed_teacher``)
+        #: behind the same path would not be exact (``keydance.training.distil.check_resumed_teacher``)
         ck, self.sha256 = load_checkpoint_and_digest(path)
-        net, _, teacher_skeleton = build_model(ck)
-        if teacher_skeleton.joints != skeleton.joints:
-            raise KeydanceError(f"train.vfac_teacher is a {teacher_skeleton.name!r} model "
-                                f"({teacher_skeleton.num_joints} joints); the training data is "
-                                f"{skeleton.name!r} ({skeleton.num_joints} joints)", path)
-        self.net = net.to(device).eval()
+        net, _, self.skeleton = build_model(ck)
+        self.net = net.eval()
         for p in self.net.parameters():
             p.requires_grad_(False)
+        self.path, self.device = path, device
+        self.attach(skeleton or self.skeleton, device)
+
+    def attach(self, skeleton: Skeleton, device) -> None:
+        """Serve windows of ``skeleton`` (the training data's; refused unless it has the teacher's
+        joints) on ``device``: the training loop calls this once it knows both."""
+        if self.skeleton.joints != skeleton.joints:
+            raise KeydanceError(f"train.vfac_teacher is a {self.skeleton.name!r} model "
+                                f"({self.skeleton.num_joints} joints); the training data is "
+                                f"{skeleton.name!r} ({skeleton.num_joints} joints)", self.path)
+        self.net = self.net.to(device)
         self.skeleton, self.device = skeleton, device
-        self.path = path
 
     def motion(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
         """Canonical (B, N+1, ...) windows -> the teacher's global positions (B, N+1, J, 3) cm,
@@ -81,13 +90,3 @@ class FollowTeacher:
             out["contacts"][i, 1:] = f.contacts[1:]
             out["vel"][i, 1:] = f.velocities[1:]
         return out
-
-
-def check_resumed_teacher(ck: dict, teacher: FollowTeacher | None) -> None:
-    """Refuse to resume a run whose teacher file is not the one it was trained with (a run saved
-    before checkpoints kept the teacher's SHA-256 is not checked)."""
-    kept = ck.get("teacher_sha256")
-    if teacher is not None and kept and kept != teacher.sha256:
-        raise KeydanceError("--resume: train.vfac_teacher is not the file this run was trained with (its SHA-256 "
-                            f"differs: {teacher.sha256[:12]} against the run's {kept[:12]}), so the resume would "
-                            "not be exact; put the original back at this path to resume", teacher.path)

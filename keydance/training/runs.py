@@ -1,5 +1,5 @@
-"""A training run's folder: its lock (one run per folder), config.json and metrics.jsonl, and the
-description of the machine that ran it."""
+"""A training run's folder: opening it (fresh or resumed), its lock (one run per folder),
+config.json and metrics.jsonl, and the description of the machine that ran it."""
 
 from __future__ import annotations
 
@@ -8,7 +8,10 @@ import os
 import platform
 from pathlib import Path
 
+from keydance.checkpoint import load_checkpoint
 from keydance.errors import KeydanceError, atomic_write
+from keydance.model.config import retired_settings
+from keydance.training.distributed import Distributed
 
 
 def machine() -> str:
@@ -56,3 +59,36 @@ def start_run_logs(run: Path, cfg, resumed_at: int | None) -> None:
                 pass
         with atomic_write(metrics_log, "w") as fh:
             fh.write("".join(x + "\n" for x in keep))
+
+
+def open_run(out: str, resume: bool, dist: Distributed):
+    """(run folder, its lock or None, the checkpoint to resume or None). Rank 0 makes the folder,
+    holds its lock and clears half-written temporaries; a fresh run refuses a used folder."""
+    run = Path(out)
+    lock = None
+    if dist.main:
+        from keydance.outputs import check_new_folder
+
+        if run.exists() and not run.is_dir():
+            raise KeydanceError("--out names an existing file; a run is a folder (choose a new name)", run)
+        check_new_folder(run)  # its nearest existing folder can be written: nothing is made before
+        try:
+            run.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise KeydanceError(f"cannot make the run folder ({err.strerror or err})", run) from None
+        lock = hold_run_lock(run)
+        for stale in run.glob(".checkpoint-*.pt.*.tmp"):  # half-written by a killed run
+            stale.unlink(missing_ok=True)
+    last_path = run / "checkpoint-last.pt"
+    if resume:
+        if not last_path.is_file():
+            raise KeydanceError("--resume: no checkpoint-last.pt to resume from", run)
+        ck = load_checkpoint(last_path)
+        retired = retired_settings(ck["config"])
+        if retired:
+            raise KeydanceError(f"--resume: this run was trained with {', '.join(retired)}, which this keydance "
+                                "no longer has, so the resume would not be exact", last_path)
+        return run, lock, ck
+    if last_path.exists() and dist.main:
+        raise KeydanceError("run folder already has a checkpoint; pass --resume or choose a new --out", run)
+    return run, lock, None
