@@ -37,7 +37,7 @@ def data_dir() -> Path:
 @pytest.fixture(scope="session")
 def tiny_cyprus(tmp_path_factory):
     """A one-step checkpoint on the three Cyprus clips (quality is irrelevant to the export and
-    error tests that use it), made once per session."""
+    error tests that use it), made once per test run."""
     import json
 
     if not CYPRUS_23.is_dir():

@@ -3,7 +3,7 @@ warnings), the model's response to them, foot locking, variants, and the command
 
 The model-response tests need a trained melody checkpoint: the repository's
 ``checkpoints/melody.pt``, or the file named by ``KEYDANCE_TEST_CHECKPOINT``; they skip without
-one. The rest use a one-step Cyprus checkpoint made once per session.
+one. The rest use a one-step Cyprus checkpoint made once per test run.
 """
 
 from __future__ import annotations

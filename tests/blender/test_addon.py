@@ -29,7 +29,7 @@ KEYS = (1, 61, 161)  # 60 and 100 frames apart
 
 @pytest.fixture(scope="module")
 def addon():
-    """The add-on, registered in a bare Blender session, its executable set to the project's keydance."""
+    """The add-on, registered in a bare Blender instance, its executable set to the project's keydance."""
     import addon_utils
 
     if not KEYDANCE.is_file():
