@@ -185,12 +185,13 @@ def example_from(ck: dict, clip: str | os.PathLike, start: int = 0, frames: int 
     with the clip's name and the split the checkpoint put it in ("test" for an honest demo)."""
     import torch
 
+    from keydance.data.cache import clip_stem
     from keydance.io import load_motion
     from keydance.skeleton import Skeleton
 
     skel = Skeleton.from_dict(ck["skeleton"])
     motion = load_motion(clip, skeleton=skel.name)
-    name = Path(clip).name if Path(clip).is_dir() else Path(clip).stem  # as splits name clips
+    name = clip_stem(clip)
     split = (ck.get("split") or {}).get(name)
     if split is None:
         raise KeydanceError("the clip is not in the checkpoint's split (its clips are named by file or folder)", clip)

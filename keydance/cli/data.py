@@ -5,10 +5,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-
+from keydance.data import cache as split
 from keydance.data import overlap
 from keydance.errors import KeydanceError
+from keydance.settings import Range
+
+#: rows ``keydance overlap`` prints (0 = all)
+TOP = Range(0, None, integer=True)
 
 
 def _convert(args) -> None:
@@ -85,7 +88,6 @@ def _info(args) -> None:
 def _prepare(args) -> None:
     from keydance.data.cache import SplitSettings, prepare
 
-    _check_prepare_args(args)
     settings = SplitSettings(args.test_fraction, args.val_fraction, args.seed, args.overlap_threshold, args.min_run,
                              args.margin, args.min_piece, args.style_pattern or None, args.split_candidates)
     index = prepare(args.data, args.output, skeleton=args.skeleton, progress=not args.quiet, settings=settings)
@@ -103,19 +105,19 @@ def _prepare(args) -> None:
 
 
 def _overlap(args) -> None:
-    from keydance.data.cache import find_clips
+    from keydance.data.cache import clip_stem, find_clips
     from keydance.features import motion_features
     from keydance.io import load_motion, require_skeleton
 
-    _check_overlap_args(args)
     names, poses = [], []
     for f in find_clips(args.data):
         motion = load_motion(f, skeleton=args.skeleton)
         feats = motion_features(motion, require_skeleton(motion))
-        names.append(f.name if f.is_dir() else f.stem)
+        names.append(clip_stem(f))
         poses.append(overlap.pose_vectors(feats.local_positions))
     ov = overlap.find_overlap(names, poses, args.overlap_threshold, args.min_run)
-    pairs = [p for p in overlap.shared_pairs(ov) if p.a < p.b]
+    ordered = overlap.shared_pairs(ov)
+    pairs = [p for p in ordered if p.a < p.b]
     if args.json:
         from keydance.errors import atomic_write, check_output_path
 
@@ -126,7 +128,7 @@ def _overlap(args) -> None:
             json.dump(dict(threshold_cm=args.overlap_threshold, min_run=args.min_run, pairs=rows), fh, indent=1)
     print(f"{len(names)} clips, {sum(ov.frames)} frames; {len(pairs)} pairs share a stretch of {args.min_run}+ frames "
           f"within {args.overlap_threshold:g} cm")
-    groups = [g for g in overlap.linked_groups(ov) if len(g) > 1]
+    groups = [g for g in overlap.linked_groups(ov, ordered) if len(g) > 1]
     if groups:
         g = groups[0]
         frames = sum(int(ov.frames[ov.names.index(n)]) for n in g)
@@ -137,36 +139,6 @@ def _overlap(args) -> None:
         st = ", ".join(f"{i}-{j - 1}{o:+d}" for i, j, o in p.stretches[:4])
         more = f", ... ({len(p.stretches)})" if len(p.stretches) > 4 else ""
         print(f"{p.a:<16} {p.b:<16} {p.shared:>7} {p.longest:>8}  {st}{more}")
-
-
-def _check_overlap_args(args) -> None:
-    if not (np.isfinite(args.overlap_threshold) and args.overlap_threshold > 0):
-        raise KeydanceError(f"--overlap-threshold must be a positive number of cm, got {args.overlap_threshold}")
-    if args.min_run < 1:
-        raise KeydanceError(f"--min-run must be at least 1 frame, got {args.min_run}")
-
-
-def _check_prepare_args(args) -> None:
-    _check_overlap_args(args)
-    for name, v in (("--test-fraction", args.test_fraction), ("--val-fraction", args.val_fraction)):
-        if not (np.isfinite(v) and 0 <= v < 1):
-            raise KeydanceError(f"{name} must be in [0, 1), got {v}")
-    if not args.test_fraction + args.val_fraction < 1:
-        raise KeydanceError(f"--test-fraction and --val-fraction must sum to less than 1, got "
-                            f"{args.test_fraction + args.val_fraction:g}")
-    for name, v, lo in (("--margin", args.margin, 0), ("--min-piece", args.min_piece, 1),
-                        ("--split-candidates", args.split_candidates, 1)):
-        if v < lo:
-            raise KeydanceError(f"{name} must be at least {lo}, got {v}")
-    if args.split_candidates > 100000:
-        raise KeydanceError(f"--split-candidates must be at most 100000, got {args.split_candidates}")
-    if args.style_pattern:
-        import re
-
-        try:
-            re.compile(args.style_pattern)
-        except re.error as err:
-            raise KeydanceError(f"--style-pattern is not a regular expression ({err})") from None
 
 
 def register(sub) -> None:
@@ -197,19 +169,24 @@ def register(sub) -> None:
     pr.add_argument("data", nargs="+")
     pr.add_argument("-o", "--output", required=True, metavar="CACHE")
     pr.add_argument("--skeleton")
-    pr.add_argument("--test-fraction", type=float, default=0.2, help="share of clips held out for testing")
-    pr.add_argument("--val-fraction", type=float, default=0.1,
-                    help="share of clips for validation (checkpoint choice, early stopping, tuning)")
+    pr.add_argument("--test-fraction", type=split.HELD_SHARE.arg, default=0.2,
+                    help=split.HELD_SHARE.help("share of each style's distinct frames held out for testing"))
+    pr.add_argument("--val-fraction", type=split.HELD_SHARE.arg, default=0.1,
+                    help=split.HELD_SHARE.help("share of each style's distinct frames for validation (checkpoint "
+                                               "choice, early stopping, tuning)"))
     pr.add_argument("--seed", type=int, default=0)
     _overlap_args(pr)
-    pr.add_argument("--margin", type=int, default=overlap.MARGIN,
-                    help="frames left out of training each side of a stretch shared with a held-out clip")
-    pr.add_argument("--min-piece", type=int, default=overlap.MIN_PIECE,
-                    help="training pieces shorter than this (frames) are dropped: the longest training window")
+    pr.add_argument("--margin", type=split.MARGIN.arg, default=overlap.MARGIN,
+                    help=split.MARGIN.help("frames left out of training each side of a stretch shared with a "
+                                           "held-out clip"))
+    pr.add_argument("--min-piece", type=split.MIN_PIECE.arg, default=overlap.MIN_PIECE,
+                    help=split.MIN_PIECE.help("training pieces a cut leaves shorter than this (frames) are dropped: "
+                                              "the longest training window"))
     pr.add_argument("--style-pattern", default=overlap.STYLE_PATTERN, metavar="REGEX",
                     help="the style in a clip name (its first group); shares are kept per style; '' for none")
-    pr.add_argument("--split-candidates", type=int, default=overlap.CANDIDATES,
-                    help="seeded candidate splits; the one whose cuts cost the fewest training frames is kept")
+    pr.add_argument("--split-candidates", type=split.CANDIDATES.arg, default=overlap.CANDIDATES,
+                    help=split.CANDIDATES.help("seeded candidate splits; the one whose cuts cost the fewest "
+                                               "training frames is kept"))
     pr.add_argument("--quiet", action="store_true")
     pr.set_defaults(func=_prepare)
 
@@ -218,13 +195,14 @@ def register(sub) -> None:
     o.add_argument("data", nargs="+", help="motion files or folders (any format convert reads)")
     o.add_argument("--skeleton")
     _overlap_args(o)
-    o.add_argument("--top", type=int, default=40, help="rows to print (0 = all)")
+    o.add_argument("--top", type=TOP.arg, default=40, help=TOP.help("rows to print (0 = all)"))
     o.add_argument("--json", metavar="OUT", help="also write every pair and stretch as JSON")
     o.set_defaults(func=_overlap)
 
 
 def _overlap_args(p) -> None:
-    p.add_argument("--overlap-threshold", type=float, default=overlap.THRESHOLD_CM, metavar="CM",
-                   help="two poses match within this RMS distance over the joints (root-relative, facing frame)")
-    p.add_argument("--min-run", type=int, default=overlap.MIN_RUN, metavar="FRAMES",
-                   help="a shared stretch is at least this many consecutive matching frames")
+    p.add_argument("--overlap-threshold", type=split.THRESHOLD.arg, default=overlap.THRESHOLD_CM, metavar="CM",
+                   help=split.THRESHOLD.help("two poses match within this RMS distance over the joints "
+                                             "(root-relative, facing frame)"))
+    p.add_argument("--min-run", type=split.MIN_RUN.arg, default=overlap.MIN_RUN, metavar="FRAMES",
+                   help=split.MIN_RUN.help("a shared stretch is at least this many consecutive matching frames"))

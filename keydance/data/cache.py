@@ -18,6 +18,7 @@ import numpy as np
 
 from keydance.data import overlap
 from keydance.errors import KeydanceError, atomic_write
+from keydance.settings import Range
 from keydance.features import FEATURE_VERSION, Features, motion_features
 from keydance.kinematics import median_bone_lengths
 
@@ -60,10 +61,16 @@ def _fingerprint(path: Path) -> str:
     return f"{f.resolve()}|{st.st_size}|{st.st_mtime_ns}|v{FEATURE_VERSION}"
 
 
+def clip_stem(path: str | os.PathLike) -> str:
+    """A clip's name as the splits record it: a folder's name, a file's stem."""
+    path = Path(path)
+    return path.name if path.is_dir() else path.stem
+
+
 def _clip_name(path: Path, taken: set[str]) -> str:
     """The clip's file (or melody folder) name; a short hash of its path only on a clash, so the
     seeded split depends on clip names alone, not on where the data folder sits."""
-    stem = path.name if path.is_dir() else path.stem
+    stem = clip_stem(path)
     if stem not in taken:
         return stem
     return f"{stem}-{hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:6]}"
@@ -99,9 +106,19 @@ def _stats(clips: list[Clip]) -> dict[str, list]:
     return out
 
 
+#: the ranges of the split's settings (``prepare``'s and ``overlap``'s flags use them as types)
+HELD_SHARE = Range(0, 1, hi_open=True)  # --test-fraction, --val-fraction (and their sum)
+THRESHOLD = Range(0, None, lo_open=True)  # cm
+MIN_RUN = Range(1, None, integer=True)  # frames
+MARGIN = Range(0, None, integer=True)  # frames
+MIN_PIECE = Range(1, None, integer=True)  # frames
+CANDIDATES = Range(1, 100000, integer=True)
+
+
 @dataclass
 class SplitSettings:
-    """How ``prepare`` splits the clips (``keydance.data.overlap``; docs/data.md)."""
+    """How ``prepare`` splits the clips (``keydance.data.overlap``; docs/data.md); checked on
+    creation, so the library refuses what the command line refuses."""
 
     test_fraction: float = 0.2
     val_fraction: float = 0.1
@@ -112,6 +129,27 @@ class SplitSettings:
     min_piece: int = overlap.MIN_PIECE
     style_pattern: str | None = overlap.STYLE_PATTERN
     candidates: int = overlap.CANDIDATES
+
+    def __post_init__(self) -> None:
+        for name, rng in (("test_fraction", HELD_SHARE), ("val_fraction", HELD_SHARE), ("threshold", THRESHOLD),
+                          ("min_run", MIN_RUN), ("margin", MARGIN), ("min_piece", MIN_PIECE),
+                          ("candidates", CANDIDATES)):
+            rng.check(_FLAGS[name], getattr(self, name))
+        if not self.test_fraction + self.val_fraction < 1:
+            raise KeydanceError(f"--test-fraction and --val-fraction must sum to less than 1, got "
+                                f"{self.test_fraction + self.val_fraction:g}")
+        if self.style_pattern:
+            import re
+
+            try:
+                re.compile(self.style_pattern)
+            except re.error as err:
+                raise KeydanceError(f"--style-pattern is not a regular expression ({err})") from None
+
+
+#: each setting's command-line flag, the name its messages use
+_FLAGS = dict(test_fraction="--test-fraction", val_fraction="--val-fraction", threshold="--overlap-threshold",
+              min_run="--min-run", margin="--margin", min_piece="--min-piece", candidates="--split-candidates")
 
 
 def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: str | None = None,
@@ -143,13 +181,14 @@ def prepare(paths: list[str | os.PathLike], cache: str | os.PathLike, skeleton: 
             e["excluded"] = sp.excluded[e["name"]]
         else:
             e.pop("excluded", None)
+    pairs = overlap.shared_pairs(ov)
     index = dict(feature_version=FEATURE_VERSION, skeleton=skel.to_dict(), seed=settings.seed,
                  test_fraction=settings.test_fraction, val_fraction=settings.val_fraction,
                  split_settings=asdict(settings), clips=entries,
-                 split_summary=dict(sp.summary(), pairs=sum(p.a < p.b for p in overlap.shared_pairs(ov)),
-                                    largest_group=max(len(g) for g in overlap.linked_groups(ov))))
-    train = load_clips(cache, index, split="train")
-    index["stats"] = _stats(train or load_clips(cache, index))
+                 split_summary=dict(sp.summary(), pairs=sum(p.a < p.b for p in pairs),
+                                    largest_group=max(len(g) for g in overlap.linked_groups(ov, pairs))))
+    train = [p for c, e in zip(clips, entries) if e["split"] == "train" for p in _pieces(c, e.get("excluded"))]
+    index["stats"] = _stats(train or clips)  # the clips read above, not read again
     with atomic_write(cache / INDEX, "w") as fh:
         json.dump(index, fh, indent=1)
     log.info("prepared %d clips (%d reused) in %s", len(entries), reused, cache)
@@ -259,10 +298,16 @@ def load_clips(cache: str | os.PathLike, index: dict | None = None, split: str |
             feats = Features(**{k: np.asarray(z[k], np.float32) for k in FEATURE_KEYS})
             bones = np.asarray(z["bone_lengths"])
         clip = Clip(e["name"], e["source"], e.get("split", "train"), feats, bones)
-        if split == "train" and e.get("excluded"):
-            for i, j in overlap.pieces(feats.num_frames, e["excluded"]):
-                sub = Features(**{k: getattr(feats, k)[i:j] for k in FEATURE_KEYS})
-                out.append(Clip(e["name"], e["source"], "train", sub, bones, (i, j)))
-        else:
-            out.append(clip)
+        out += _pieces(clip, e.get("excluded")) if split == "train" else [clip]
+    return out
+
+
+def _pieces(clip: Clip, excluded: list[list[int]] | None) -> list[Clip]:
+    """A training clip as the pieces training uses (the clip itself where nothing is excluded)."""
+    if not excluded:
+        return [clip]
+    out = []
+    for i, j in overlap.pieces(clip.features.num_frames, excluded):
+        sub = Features(**{k: getattr(clip.features, k)[i:j] for k in FEATURE_KEYS})
+        out.append(Clip(clip.name, clip.source, "train", sub, clip.bone_lengths, (i, j)))
     return out

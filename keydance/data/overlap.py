@@ -161,8 +161,9 @@ def shared_pairs(ov: Overlap) -> list[SharedPair]:
     return sorted(out, key=lambda p: (-p.shared, p.a, p.b))
 
 
-def linked_groups(ov: Overlap) -> list[list[str]]:
-    """The clips linked by shared stretches (connected components), largest first."""
+def linked_groups(ov: Overlap, pairs: list[SharedPair] | None = None) -> list[list[str]]:
+    """The clips linked by shared stretches (connected components), largest first; ``pairs``:
+    ``shared_pairs(ov)`` where the caller has it already."""
     parent = list(range(len(ov.names)))
 
     def root(i: int) -> int:
@@ -171,7 +172,7 @@ def linked_groups(ov: Overlap) -> list[list[str]]:
             i = parent[i]
         return i
 
-    for p in shared_pairs(ov):
+    for p in shared_pairs(ov) if pairs is None else pairs:
         parent[root(ov.names.index(p.a))] = root(ov.names.index(p.b))
     groups: dict[int, list[str]] = {}
     for i, n in enumerate(ov.names):

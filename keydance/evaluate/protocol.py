@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from keydance.data.cache import clip_stem
 from keydance.errors import KeydanceError
 from keydance.evaluate import DEFAULT_METHODS, FOLLOW_CHOICES, LENGTHS, METHODS, SPLITS, STRIDE
 from keydance.metrics import DELTA_R, DELTA_V, aggregate, concat, transition_metrics
@@ -163,11 +164,6 @@ def predict_fn_for(method: str, checkpoint: str | os.PathLike | None = None, fol
 
     net, _, skel = build_model(ck)
     return model_predict_fn(net, skel, follow=follow), skel
-
-
-def clip_stem(path: Path) -> str:
-    """A clip's name as the splits record it: a folder's name, a file's stem."""
-    return path.name if path.is_dir() else path.stem
 
 
 def split_stems(ck: dict, which: str) -> set[str]:
