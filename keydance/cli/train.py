@@ -1,4 +1,5 @@
-"""``keydance train`` (the paper's network or, with ``--method rmi``, the RMI baseline),
+"""``keydance train`` (the paper's network; with ``--method transformer`` the whole-window
+Transformer, with ``--method rmi`` the RMI baseline),
 ``keydance plot-training``, and the checkpoint tools ``keydance average`` and ``keydance slim``;
 torch loads only when they run."""
 
@@ -38,10 +39,18 @@ def _train(args) -> None:
                             resume=args.resume, device=args.device, progress=not args.quiet,
                             skeleton=args.skeleton, max_minutes=args.max_minutes)
     else:
-        from keydance.model import build_config
         from keydance.training.loop import train
 
-        cfg = build_config(args.preset, args.config, args.ablation, args.seed)
+        if args.method == "transformer":
+            from keydance.model.transformer import build_transformer_config
+
+            if args.ablation:
+                raise KeydanceError("--ablation applies to the paper's network, not to --method transformer")
+            cfg = build_transformer_config(args.preset, args.config, args.seed)
+        else:
+            from keydance.model import build_config
+
+            cfg = build_config(args.preset, args.config, args.ablation, args.seed)
         if args.init_from:
             cfg.train.init_from = str(args.init_from)
         summary = train(cfg, args.data, args.out, max_steps=args.max_steps, resume=args.resume,
@@ -97,8 +106,9 @@ def _slim(args) -> None:
 
 def register(sub) -> None:
     t = sub.add_parser("train", help="train the network (also under torchrun for DDP)")
-    t.add_argument("--method", choices=("keydance", "rmi"), default="keydance",
-                   help="the paper's network (default) or the RMI baseline (Harvey et al. 2020)")
+    t.add_argument("--method", choices=("keydance", "transformer", "rmi"), default="keydance",
+                   help="the paper's network (default), the whole-window Transformer in-betweener or the RMI "
+                        "baseline (Harvey et al. 2020)")
     t.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
     t.add_argument("--config", help="TOML or JSON file of overrides, e.g. {\"train\": {\"lr\": 0.001}}")
     t.add_argument("--data", nargs="+", required=True, help="data folders, clips or a prepared cache")

@@ -250,7 +250,8 @@ _SHARE = Range(0, 1)
 #: The range of every numeric config field, by its dotted name (a list's items each, by its
 #: name): a config file, or a run's saved config, holding a value outside it (or a NaN or
 #: infinite one) is refused in one line naming the field and the range. The RMI baseline's
-#: fields (keydance.baselines.rmi) are here too. A numeric field not listed must be finite.
+#: fields (keydance.baselines.rmi) and the transformer's (keydance.model.transformer) are here too.
+#: A numeric field not listed must be finite.
 CONFIG_RANGES: dict[str, Range] = {
     "model.enc_hidden": _SIZE, "model.dec_hidden": _SIZE, "model.tf_heads": Range(1, 256, integer=True),
     "model.tf_head_dim": Range(1, 4096, integer=True), "model.tf_ff": Range(1, 65536, integer=True),
@@ -259,6 +260,9 @@ CONFIG_RANGES: dict[str, Range] = {
     "model.tta_max": Range(1, 10000, integer=True), "model.tta_basis": Range(0, 1e9, lo_open=True),
     "model.noise_sigma": Range(0, 100), "model.noise_t_zero": Range(0, 10000, integer=True),
     "model.noise_t_max": Range(0, 10000, integer=True),
+    "model.d_model": _SIZE, "model.heads": Range(1, 256, integer=True), "model.layers": Range(1, 64, integer=True),
+    "model.ff": Range(1, 65536, integer=True), "model.dropout": Range(0, 1, hi_open=True),
+    "model.buckets": Range(4, 4096, integer=True), "model.max_distance": Range(2, 10000, integer=True),
     "loss.w_rec": _WEIGHT, "loss.w_con": _WEIGHT, "loss.w_root": _WEIGHT, "loss.w_key": _WEIGHT,
     "loss.w_vfac": _WEIGHT, "loss.w_pos": _WEIGHT, "loss.w_contacts": _WEIGHT,
     "loss.key_frames": Range(0, 400, integer=True), "loss.length_unit_cm": Range(0, 1e4, lo_open=True),

@@ -2,7 +2,8 @@
 
 ``FAMILY_MODULES`` names, for each kind, the module whose ``FAMILY`` defines it: the paper's
 network ("keydance", configs without a ``kind`` key) in ``keydance.model.family``, the RMI
-baseline ("rmi") in ``keydance.baselines.rmi``. ``family_of`` imports that module on first use,
+baseline ("rmi") in ``keydance.baselines.rmi``, the whole-window Transformer ("transformer") in
+``keydance.model.transformer``. ``family_of`` imports that module on first use,
 so loading a checkpoint imports its own family and nothing else (no training code). The
 training loop and checkpoint loading ask this registry; they never import a family themselves.
 """
@@ -39,7 +40,8 @@ class ModelFamily:
 
 
 #: kind -> the module whose ``FAMILY`` is that kind's ModelFamily (imported by ``family_of``).
-FAMILY_MODULES = {DEFAULT_KIND: "keydance.model.family", "rmi": "keydance.baselines.rmi"}
+FAMILY_MODULES = {DEFAULT_KIND: "keydance.model.family", "rmi": "keydance.baselines.rmi",
+                  "transformer": "keydance.model.transformer"}
 
 
 def kind_of(config: dict) -> str:
