@@ -112,8 +112,10 @@ LAYERS = [
 ]
 
 #: Imports that point up the layers on purpose, each inside a function only (checked): the
-#: "keydance" model family's losses are training code, imported when training first calls them.
-LAZY_UP = {("keydance.model.family", "keydance.training.losses")}
+#: "keydance" and "transformer" model families' losses are training code, imported when training first
+#: calls them.
+LAZY_UP = {("keydance.model.family", "keydance.training.losses"),
+           ("keydance.model.transformer", "keydance.training.losses")}
 
 
 def _layer(module: str) -> int:
