@@ -20,6 +20,7 @@ from bpy.props import (
 )
 
 from . import fill as _fill
+from . import panel as _panel
 
 ADDON_ID = __package__
 
@@ -34,12 +35,19 @@ class KEYDANCE_AP_preferences(bpy.types.AddonPreferences):
         default=shutil.which("keydance") or "",
     )
 
+    models_folder: StringProperty(
+        name="Models folder", subtype='DIR_PATH', default="",
+        description="The shipped models, for an empty Checkpoint (empty: checkpoints/ of the keydance checkout "
+                    "the executable is in)")
+
     def draw(self, context):
         self.layout.prop(self, "executable")
+        self.layout.prop(self, "models_folder")
 
 
 class KeydanceSettings(bpy.types.PropertyGroup):
-    checkpoint: StringProperty(name="Checkpoint", description="keydance checkpoint (.pt)", subtype='FILE_PATH')
+    checkpoint: StringProperty(name="Checkpoint", subtype='FILE_PATH',
+                               description="keydance checkpoint (.pt); empty: the best shipped model for the armature")
     trajectory: EnumProperty(
         name="Trajectory",
         description="Root path between the keys (keydance --trajectory)",
@@ -89,7 +97,7 @@ class KEYDANCE_OT_fill(bpy.types.Operator):
                             trajectory=s.trajectory, arc_radius=s.arc_radius, jump_height=s.jump_height,
                             velocity_scale=s.velocity_scale, part_scales=dict(zip(_fill.PARTS, s.part_scales)),
                             foot_lock=s.foot_lock, variants=s.variants, scale_to_cm=s.scale_to_cm,
-                            bone_map=s.bone_map)
+                            bone_map=s.bone_map, models_folder=preferences(context).models_folder)
         wm = context.window_manager
         wm.progress_begin(0, 100)
         try:
@@ -115,12 +123,14 @@ class KEYDANCE_PT_panel(bpy.types.Panel):
         obj = context.active_object
         if obj is None or obj.type != 'ARMATURE':
             layout.label(text="Select an armature", icon='INFO')
-        else:
+        s = context.scene.keydance
+        if obj is not None and obj.type == 'ARMATURE':
             frames = _fill.keyed_frames(obj, context.scene)
             layout.label(text=f"{obj.name}: {len(frames)} keyed frames", icon='ARMATURE_DATA')
-        s = context.scene.keydance
         layout.prop(s, "checkpoint")
         layout.prop(s, "bone_map")
+        if obj is not None and obj.type == 'ARMATURE':
+            _panel.draw_rig(layout, context, obj, s, preferences(context))
         layout.prop(s, "trajectory")
         if s.trajectory == 'arc':
             layout.prop(s, "arc_radius")

@@ -14,7 +14,6 @@ so the file is Y up; the result is imported with the default axes, which turns i
 from __future__ import annotations
 
 import itertools
-import json
 import os
 import shutil
 import subprocess
@@ -24,7 +23,9 @@ from dataclasses import dataclass, field
 import bpy
 from bpy_extras.io_utils import axis_conversion
 
-from .bonemap import FillError, parse_bone_map
+from . import choose, retarget
+from .bonemap import FillError
+from .choose import checkpoint_joints, load_bone_map  # noqa: F401 - the add-on's API
 
 MIN_LENGTH, MAX_LENGTH = 5, 400  # keydance's limits per segment
 PARTS = ("trunk", "left_arm", "right_arm", "left_leg", "right_leg")  # keydance's body parts
@@ -46,6 +47,7 @@ class Request:
     variants: int = 1
     scale_to_cm: float = 1.0  # Blender units times this = cm
     bone_map: str = ""  # TOML of checkpoint joint = "armature bone" pairs, or empty
+    models_folder: str = ""  # the shipped models, for an empty checkpoint (default: beside the executable)
 
     def trajectory_spec(self) -> str:
         """keydance's --trajectory for the panel's choice."""
@@ -107,41 +109,6 @@ def check_request(obj, scene) -> list[int]:
             raise FillError(f"keyed frames {a} and {b} are {b - a} frames apart; keydance fills "
                             f"{MIN_LENGTH} to {MAX_LENGTH} frames per segment")
     return frames
-
-
-def load_bone_map(path: str, obj, joints=None) -> dict[str, str]:
-    """{armature bone: checkpoint joint} from a TOML file of ``joint = "bone"`` pairs (all at the
-    top level or all under ``[bones]``); bones it does not name keep their own names. FillError
-    (``bonemap.parse_bone_map``) for a file that is missing, not UTF-8 or not TOML, mixes the two
-    layouts, holds a value that is not a name or a joint name that would break a BVH line, names
-    a bone the armature lacks, or (``joints``: the checkpoint's) a joint the skeleton lacks."""
-    if not path:
-        return {}
-    path = bpy.path.abspath(path)
-    try:
-        with open(path, "rb") as fh:
-            data = fh.read()
-    except OSError as e:
-        raise FillError(f"bone map {path}: {e.strerror or e}") from e
-    return parse_bone_map(data, path, [b.name for b in obj.data.bones], obj.name, joints)
-
-
-def checkpoint_joints(executable: str, checkpoint: str) -> list[str] | None:
-    """The checkpoint skeleton's joint names (``keydance info CK --json``), for the bone map's
-    check; None from a keydance too old to say."""
-    try:
-        done = subprocess.run([executable, "info", checkpoint, "--json"], check=False, capture_output=True,
-                              text=True)
-    except OSError as e:
-        raise FillError(f"could not run {executable}: {e}") from e
-    if done.returncode != 0:
-        lines = [ln for ln in done.stderr.strip().splitlines() if ln.strip()]
-        raise FillError(lines[-1] if lines else f"keydance info exited with status {done.returncode}")
-    try:
-        names = json.loads(done.stdout).get("joint_names")
-    except (ValueError, AttributeError):
-        return None
-    return [str(n) for n in names] if isinstance(names, list) else None
 
 
 def rename_bvh_joints(path: str, names: dict[str, str]) -> None:
@@ -287,13 +254,13 @@ def _channels(pb, animated: set[str]) -> list[str]:
     return (["location"] if moves else []) + [rot]
 
 
-def hold_user_keys(context, obj, frames: list[int], animated: set[str]) -> None:
-    """Key every channel the fill will write on the user's keyed frames where it has no key yet,
-    with the value it has now, so the new keys cannot change those poses."""
+def hold_user_keys(context, obj, frames: list[int], animated: set[str], bones=None) -> None:
+    """Key every channel the fill will write (on ``bones``, default all) on the user's keyed frames
+    where it has no key yet, with the value it has now, so the new keys cannot change those poses."""
     for f in frames:
         context.scene.frame_set(f)
         fcurves = {(fc.data_path, fc.array_index): fc for fc in action_fcurves(obj)}
-        for pb in obj.pose.bones:
+        for pb in _pose_bones(obj, bones):
             for attr in _channels(pb, animated):
                 path = _bone_path(pb, attr)
                 for i in range(len(getattr(pb, attr))):
@@ -301,8 +268,13 @@ def hold_user_keys(context, obj, frames: list[int], animated: set[str]) -> None:
                         pb.keyframe_insert(attr, index=i, frame=f, group=pb.name)
 
 
-def write_keys(obj, poses: dict, user_frames: list[int], animated: set[str], progress=None) -> int:
-    """Key the poses on every frame strictly between the user's keyed frames; returns keys written."""
+def _pose_bones(obj, bones=None) -> list:
+    return list(obj.pose.bones) if bones is None else [obj.pose.bones[b] for b in bones]
+
+
+def write_keys(obj, poses: dict, user_frames: list[int], animated: set[str], progress=None, bones=None) -> int:
+    """Key the poses (of ``bones``, default all) on every frame strictly between the user's keyed
+    frames; returns keys written."""
     keep = set(user_frames)
     prev_euler = {}
     n = 0
@@ -310,7 +282,7 @@ def write_keys(obj, poses: dict, user_frames: list[int], animated: set[str], pro
         if f in keep or not user_frames[0] < f < user_frames[-1]:
             continue
         basis = basis_matrices(obj, poses[f])
-        for pb in obj.pose.bones:
+        for pb in _pose_bones(obj, bones):
             loc, quat, _ = basis[pb.name].decompose()
             chans = _channels(pb, animated)
             if "location" in chans:
@@ -332,6 +304,35 @@ def write_keys(obj, poses: dict, user_frames: list[int], animated: set[str], pro
     return n
 
 
+def _direct_poses(context, obj, req: Request, frames: list[int], renamed: dict, tmp: str, step) -> list[dict]:
+    """The armature's own skeleton through BVH files: each variant's {frame: {bone: matrix}}."""
+    bvh, out = os.path.join(tmp, "keys.bvh"), os.path.join(tmp, "out.bvh")
+    export_y_up(context, obj, bvh, frames[0], frames[-1], req.scale_to_cm)
+    rename_bvh_joints(bvh, renamed)
+    step(5)
+    run_keydance(req, bvh, frames, out)
+    step(50)
+    poses = [import_poses(context, p, obj, frames[0], frames[-1], req.scale_to_cm, renamed)
+             for p in variant_paths(out, req.variants)]
+    step(60)
+    return poses
+
+
+def generate(context, obj, req: Request, frames: list[int], step) -> tuple[list[dict], list[str] | None, set[str]]:
+    """Each variant's poses, the bones to key (None: all) and channels to key as animated."""
+    route = choose.route(obj, req)
+    req.checkpoint = route.checkpoint
+    with tempfile.TemporaryDirectory(prefix="keydance-") as tmp:
+        if route.mapping is None:
+            return _direct_poses(context, obj, req, frames, route.renamed, tmp, step), None, set()
+        def run(keys, key_frames, out):
+            run_keydance(req, keys, key_frames, out)
+        poses = retarget.generate(context, obj, route.mapping, tmp, frames, run, y_up_matrix(), req.variants, step)
+    solver_bones = retarget.Solver(obj, route.mapping).keyed_bones
+    hips = obj.pose.bones[route.mapping.joints["Hips"]]
+    return poses, solver_bones, {_bone_path(hips, "location")}
+
+
 def fill(context, obj, req: Request, progress=None) -> list[str]:
     """Fill obj's action between its keyed frames. With req.variants > 1 the K results go to new
     actions '<action>.keydance.v0' ... (v0 assigned, the original kept); returns the actions written.
@@ -339,24 +340,11 @@ def fill(context, obj, req: Request, progress=None) -> list[str]:
     scene = context.scene
     frames = check_request(obj, scene)
     req.executable = find_executable(req.executable)
-    if not req.checkpoint or not os.path.isfile(bpy.path.abspath(req.checkpoint)):
-        raise FillError(f"checkpoint not found: {bpy.path.abspath(req.checkpoint) or '(empty)'}")
-    joints = checkpoint_joints(req.executable, bpy.path.abspath(req.checkpoint)) if req.bone_map else None
-    renamed = load_bone_map(req.bone_map, obj, joints)
     step = progress or (lambda _v: None)
     saved = (scene.frame_current, scene.frame_start, scene.frame_end, context.view_layer.objects.active,
              [o for o in context.view_layer.objects if o.select_get()])
     try:
-        with tempfile.TemporaryDirectory(prefix="keydance-") as tmp:
-            bvh, out = os.path.join(tmp, "keys.bvh"), os.path.join(tmp, "out.bvh")
-            export_y_up(context, obj, bvh, frames[0], frames[-1], req.scale_to_cm)
-            rename_bvh_joints(bvh, renamed)
-            step(5)
-            run_keydance(req, bvh, frames, out)
-            step(50)
-            all_poses = [import_poses(context, p, obj, frames[0], frames[-1], req.scale_to_cm, renamed)
-                         for p in variant_paths(out, req.variants)]
-            step(60)
+        all_poses, bones, located = generate(context, obj, req, frames, step)
         # From here on the action changes (the operator's undo step restores it).
         original = obj.animation_data.action
         written = []
@@ -368,10 +356,10 @@ def fill(context, obj, req: Request, progress=None) -> list[str]:
                 obj.animation_data.action = action
                 if slot is not None and hasattr(action, "slots"):
                     obj.animation_data.action_slot = action.slots[slot.identifier]
-            animated = {fc.data_path for fc in action_fcurves(obj)}
-            hold_user_keys(context, obj, frames, animated)
-            base, span = 60 + 40.0 * k / len(all_poses), 40.0 / len(all_poses) / len(poses)
-            write_keys(obj, poses, frames, animated, lambda i, base=base, span=span: step(base + span * i))
+            animated = {fc.data_path for fc in action_fcurves(obj)} | located
+            hold_user_keys(context, obj, frames, animated, bones)
+            base, span = 60 + 40.0 * k / len(all_poses), 40.0 / len(all_poses) / max(len(poses), 1)
+            write_keys(obj, poses, frames, animated, lambda i, base=base, span=span: step(base + span * i), bones)
             written.append(obj.animation_data.action.name)
         if req.variants > 1:
             original.use_fake_user = True

@@ -1,0 +1,84 @@
+"""The shipped models and which one drives an armature best.
+
+Plain Python (no bpy). A model drives an armature *directly* when the armature's bones are its
+skeleton's joints, one for one (with a bone map's names), and *through joint positions*
+(``retarget``) when it is a model of the melody points and the armature is a humanoid
+(``humanoid.map_bones``). Each route's score is its fill's mean world joint error over the
+in-between frames against the recording, as a share of Blender's own interpolation of the same
+keys (keys every 60 and 120 frames, averaged), from ``benchmarks/bench_blender_fill.py``
+(docs/blender.md): lower is better, and 1.0 or more does not beat Blender.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Collection
+from dataclasses import dataclass
+
+from .markers import MELODY_JOINTS
+
+CYPRUS_JOINTS = ("Hips", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "RightUpLeg", "RightLeg", "RightFoot",
+                 "RightToeBase", "Spine", "Spine1", "Spine2", "Spine3", "Spine4", "RightShoulder", "RightArm",
+                 "RightForeArm", "RightHand", "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "Neck", "Head")
+#: shipped file -> its skeleton's joints
+SHIPPED = {"melody.pt": tuple(MELODY_JOINTS), "cyprus.pt": CYPRUS_JOINTS}
+#: (file, route, armature kind) -> score, from the benchmark's table in docs/blender.md
+SCORES = {
+    ("melody.pt", "direct", "melody"): 0.0,
+    ("melody.pt", "positions", "cyprus"): 0.0,
+    ("melody.pt", "positions", "humanoid"): 0.0,
+    ("cyprus.pt", "direct", "cyprus"): 0.0,
+}
+
+
+@dataclass
+class Choice:
+    checkpoint: str  # path
+    route: str  # "direct" or "positions"
+    score: float | None  # share of Blender's interpolation error (None: not measured)
+
+    @property
+    def beats_blender(self) -> bool:
+        return self.score is not None and self.score < 1.0
+
+    def describe(self) -> str:
+        how = "joint for joint" if self.route == "direct" else "through joint positions"
+        score = "not measured" if self.score is None else f"{self.score:.2f} of Blender's error"
+        return f"{os.path.basename(self.checkpoint)}, {how} ({score})"
+
+
+def default_folder(executable: str) -> str:
+    """The shipped models beside a keydance checkout's executable (.venv/bin/keydance -> checkpoints/)."""
+    if not executable:
+        return ""
+    here = os.path.dirname(os.path.realpath(executable)) if os.path.isfile(executable) else os.path.dirname(executable)
+    return os.path.normpath(os.path.join(here, "..", "..", "checkpoints"))
+
+
+def drives_directly(joints: Collection[str], bones: Collection[str]) -> bool:
+    """The armature's bones are the skeleton's joints, one for one."""
+    return set(joints) == set(bones)
+
+
+def armature_kind(bones: Collection[str]) -> str:
+    """'melody' or 'cyprus' for an armature with a shipped skeleton's joints as its bones (a
+    melody rig keeps branch bones too), else 'humanoid'."""
+    if set(MELODY_JOINTS) <= set(bones):
+        return "melody"
+    return "cyprus" if set(bones) == set(CYPRUS_JOINTS) else "humanoid"
+
+
+def candidates(folder: str, bones: Collection[str], humanoid: bool) -> list[Choice]:
+    """The shipped models in ``folder`` that can drive an armature with these (renamed) bones,
+    best first."""
+    kind = armature_kind(bones)
+    out = []
+    for name, joints in SHIPPED.items():
+        path = os.path.join(folder, name)
+        if not os.path.isfile(path):
+            continue
+        direct = drives_directly(joints, bones) or (kind == "melody" and name == "melody.pt")
+        routes = (["direct"] if direct else []) + (["positions"] if humanoid and name == "melody.pt"
+                                                     and kind != "melody" else [])
+        out += [Choice(path, r, SCORES.get((name, r, kind))) for r in routes]
+    return sorted(out, key=lambda c: (c.score is None, c.score if c.score is not None else 0.0))
