@@ -1,0 +1,153 @@
+"""A production-style armature (Mixamo or Rigify deform names, finger and twist bones, scale 0.01),
+built by script from the Cyprus test clip, filled without a bone map through joint positions: the
+keys unchanged, the finger and twist bones untouched, the mapped joints where `keydance
+synthesize` puts them. Refusals in one line with the action unchanged."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+try:
+    import bpy
+except ImportError:  # the main venv: conftest.py marks every test here skipped
+    bpy = None
+
+REPO = Path(__file__).resolve().parents[2]
+KEYDANCE = REPO / ".venv" / "bin" / "keydance"
+CLIP = REPO.parent / "shared" / "data" / "cyprus" / "authors-23joint" / "Andria_Afraid_v1.bvh"
+KEYS = (1, 61, 161)
+
+
+@pytest.fixture(scope="module")
+def addon():
+    import addon_utils
+
+    if not KEYDANCE.is_file():
+        pytest.skip(f"keydance executable not found at {KEYDANCE} (run `make install`)")
+    if not CLIP.is_file():
+        pytest.skip(f"motion data not found at {CLIP}")
+    sys.path[:0] = [str(REPO / "blender"), str(Path(__file__).parent)]
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    mod = addon_utils.enable("keydance_blender", default_set=True, handle_error=None)
+    prefs = bpy.context.preferences.addons["keydance_blender"].preferences
+    prefs.executable, prefs.models_folder = str(KEYDANCE), str(REPO / "checkpoints")
+    yield mod
+    addon_utils.disable("keydance_blender")
+
+
+def _settings():
+    s = bpy.context.scene.keydance
+    s.checkpoint, s.bone_map, s.trajectory, s.variants = "", "", 'clip', 1
+    s.velocity_scale, s.part_scales, s.foot_lock = 1.0, (1.0,) * 5, False
+    return s
+
+
+def _snapshot(obj, bones=None):
+    from keydance_blender.fill import action_fcurves
+
+    return {(fc.data_path, fc.array_index): [tuple(kp.co) for kp in fc.keyframe_points]
+            for fc in action_fcurves(obj)
+            if bones is None or any(f'"{b}"' in fc.data_path for b in bones)}
+
+
+def _heads(obj, frames, bones):
+    out = []
+    for f in frames:
+        bpy.context.scene.frame_set(f)
+        out.append([tuple(obj.pose.bones[b].head) for b in bones])
+    return np.array(out)
+
+
+def _cli(obj, mapping, tmp_path):
+    """The request through `keydance synthesize` on the points the add-on sends, mapped joints only:
+    ({joint: (T, 3) cm in the model's world}, to_model)."""
+    from keydance_blender import fill, markers, retarget
+
+    to_model, _ = retarget.size_matrices(obj, mapping, fill.y_up_matrix(), retarget.MODEL_LEG_CM)
+    joints = retarget.joint_positions(bpy.context, obj, mapping, KEYS[0], KEYS[-1], to_model)
+    keys, out = tmp_path / "keys.npz", tmp_path / "cli.npz"
+    retarget.write_points(str(keys), markers.to_melody(joints), 30.0)
+    cmd = [str(KEYDANCE), "synthesize", "--checkpoint", str(REPO / "checkpoints" / "melody.pt"), "--keyframes",
+           *[f"{keys}@{k - KEYS[0]}" for k in KEYS], "--lengths", "60", "100", "--trajectory", "clip",
+           "--velocity-scale", "1.0", "--out", str(out)]
+    done = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    return markers.targets(*retarget.read_points(str(out))), to_model
+
+
+@pytest.mark.parametrize("style", ["mixamo", "rigify"])
+def test_production_rig_filled_without_a_bone_map(addon, tmp_path, style):
+    import rigs
+    from keydance_blender import retarget
+
+    obj, added = rigs.production_rig(str(CLIP), KEYS, style)
+    _settings()
+    mapping = retarget.armature_mapping(obj, {})
+    assert mapping.convention == {"mixamo": "Mixamo", "rigify": "Rigify"}[style]
+    assert not set(added) & (set(mapping.joints.values()) | set(mapping.spine))
+    frames = list(range(KEYS[0], KEYS[-1] + 1))
+    named = list(mapping.joints.values())
+    before, extras = _heads(obj, frames, named), _snapshot(obj, added)
+    keyed_before = {k: [p for p in v if round(p[0]) in KEYS] for k, v in _snapshot(obj).items()}
+    ref, to_model = _cli(obj, mapping, tmp_path)
+
+    assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
+    after = _heads(obj, frames, named)
+    rows = [f - KEYS[0] for f in KEYS]
+    assert np.abs(after[rows] - before[rows]).max() < 1e-3  # the keyed poses
+    keyed_after = {k: [p for p in v if round(p[0]) in KEYS] for k, v in _snapshot(obj).items()}
+    assert all(keyed_after[k] == v for k, v in keyed_before.items() if v)  # the keys themselves
+    assert _snapshot(obj, added) == extras  # fingers and twist bones: their own keys, untouched
+    inner = [i for i, f in enumerate(frames) if f not in KEYS]
+    moved = np.linalg.norm(after - before, axis=-1)[inner].mean()
+    assert moved > 3.0, moved  # not Blender's interpolation
+    m = np.array(to_model)
+    err = {j: np.linalg.norm(after[inner, named.index(mapping.joints[j])] @ m.T - ref[j][inner], axis=-1).mean()
+           for j in ref}
+    mean = float(np.mean(list(err.values())))
+    assert mean < 3.0, err
+    print(f"{style}: moved {moved:.2f} cm from Blender's; mapped joints vs CLI {mean:.2f} cm mean "
+          f"(worst {max(err, key=err.get)} {max(err.values()):.2f})")
+
+
+def _cancelled_unchanged(obj, message: str):
+    before = _snapshot(obj)
+    bpy.context.view_layer.objects.active = obj
+    with pytest.raises(RuntimeError, match=message):
+        bpy.ops.keydance.fill_between_keys()
+    assert _snapshot(obj) == before
+
+
+def test_too_few_mappable_bones(addon):
+    import rigs
+
+    obj, _ = rigs.production_rig(str(CLIP), KEYS, "mixamo")
+    _settings()
+    for name in ("mixamorig:LeftHand", "mixamorig:RightForeArm"):
+        obj.data.bones[name].name = name.replace("mixamorig:", "prop_")
+    _cancelled_unchanged(obj, r"too few humanoid bones.*no bone for LeftHand, RightForeArm")
+
+
+def test_bone_map_naming_a_missing_bone(addon, tmp_path):
+    import rigs
+
+    obj, _ = rigs.production_rig(str(CLIP), KEYS, "mixamo")
+    s = _settings()
+    (tmp_path / "map.toml").write_text('[bones]\nLeftHand = "mixamorig:LeftPalm"\n')
+    s.bone_map = str(tmp_path / "map.toml")
+    _cancelled_unchanged(obj, "has no bone named mixamorig:LeftPalm")
+
+
+def test_non_humanoid_armature(addon):
+    import rigs
+
+    obj = rigs.import_clip(str(CLIP), KEYS)
+    _settings()
+    for i, b in enumerate(list(obj.data.bones)):
+        b.name = f"tentacle.{i:03d}"
+    _cancelled_unchanged(obj, "not a humanoid armature")
