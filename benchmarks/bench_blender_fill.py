@@ -62,6 +62,9 @@ def _build(case: str, keys, tmp: str):
     if case == "mixamo":
         obj, added = rigs.production_rig(str(CYPRUS_TEST), keys, "mixamo")
         return obj, [b.name for b in obj.data.bones if b.name not in added]
+    if case.endswith(".bvh"):
+        obj = rigs.import_clip(case, keys)
+        return obj, [b.name for b in obj.data.bones]
     if case == "Andria_Afraid_v1":
         obj = rigs.import_clip(str(CYPRUS_TEST), keys)
         return obj, [b.name for b in obj.data.bones]

@@ -23,12 +23,16 @@ CYPRUS_JOINTS = ("Hips", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "Rig
 #: shipped file -> its skeleton's joints
 SHIPPED = {"melody.pt": tuple(MELODY_JOINTS), "cyprus.pt": CYPRUS_JOINTS}
 #: (file, route, armature kind) -> score, from the benchmark's table in docs/blender.md
+#: (the melody rig: the three melody test clips; cyprus: Andria_Afraid_v1; humanoid: the Mixamo-named
+#: armature built from it)
 SCORES = {
-    ("melody.pt", "direct", "melody"): 0.0,
-    ("melody.pt", "positions", "cyprus"): 0.0,
-    ("melody.pt", "positions", "humanoid"): 0.0,
-    ("cyprus.pt", "direct", "cyprus"): 0.0,
+    ("melody.pt", "direct", "melody"): 1.00,
+    ("melody.pt", "positions", "cyprus"): 0.97,
+    ("melody.pt", "positions", "humanoid"): 0.96,
+    ("cyprus.pt", "direct", "cyprus"): 0.93,
 }
+#: a score above this is within the spread between clips of Blender's own: no gain to show
+BEATS_BLENDER_BELOW = 0.98
 
 
 @dataclass
@@ -39,7 +43,7 @@ class Choice:
 
     @property
     def beats_blender(self) -> bool:
-        return self.score is not None and self.score < 1.0
+        return self.score is not None and self.score < BEATS_BLENDER_BELOW
 
     def describe(self) -> str:
         how = "joint for joint" if self.route == "direct" else "through joint positions"

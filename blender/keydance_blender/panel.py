@@ -36,6 +36,8 @@ def rig_report(obj, settings, prefs) -> list[tuple[str, str]]:
         if choice.route == "direct":
             return lines + [('BONE_DATA', f"All {len(obj.data.bones)} bones keyed, joint for joint")]
     bones = [b.name for b in obj.data.bones]
+    if settings.checkpoint and models.armature_kind([renamed.get(b, b) for b in bones]) != "humanoid":
+        return lines + [('BONE_DATA', f"All {len(bones)} bones keyed, joint for joint")]
     try:
         mapping = map_bones(bones, {b.name: b.parent.name if b.parent else None for b in obj.data.bones},
                             obj.name, renamed)

@@ -335,12 +335,14 @@ def test_missing_executable(addon):
         prefs.executable = str(KEYDANCE)
 
 
-def test_keydance_error_passed_through(addon):
-    """A cyprus armature with the melody checkpoint: keydance refuses it (exit 2), nothing changes."""
-    obj = _import_clip()
-    _settings(checkpoint=MELODY_CK)
+def test_keydance_error_passed_through(addon, tmp_path):
+    """A melody rig with the cyprus checkpoint: keydance refuses it (exit 2), nothing changes."""
+    clip = tmp_path / "melody.bvh"
+    _keydance("convert", MELODY_CLIP, "-o", clip)
+    obj = _import_clip(clip=clip)
+    _settings(checkpoint=CYPRUS_CK)
     _cancelled_unchanged("keydance: error")
-    req = _fill_module().Request(executable=str(KEYDANCE), checkpoint=str(MELODY_CK))
+    req = _fill_module().Request(executable=str(KEYDANCE), checkpoint=str(CYPRUS_CK))
     with pytest.raises(_fill_module().FillError, match="keydance: error"):
         _fill_module().fill(bpy.context, obj, req)
 

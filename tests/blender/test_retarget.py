@@ -151,3 +151,39 @@ def test_non_humanoid_armature(addon):
     for i, b in enumerate(list(obj.data.bones)):
         b.name = f"tentacle.{i:03d}"
     _cancelled_unchanged(obj, "not a humanoid armature")
+
+
+def test_the_best_shipped_model_by_default(addon, tmp_path):
+    """An empty Checkpoint: the Cyprus armature gets cyprus.pt joint for joint, the Mixamo one
+    melody.pt through joint positions; the panel names the model, the keyed bones and the ones left
+    alone, and says when no shipped model beats Blender's own interpolation (the melody rig)."""
+    import rigs
+    from keydance_blender import models, panel
+    from keydance_blender.choose import auto_choice
+
+    s = _settings()
+    prefs = bpy.context.preferences.addons["keydance_blender"].preferences
+    folder = str(REPO / "checkpoints")
+    obj = rigs.import_clip(str(CLIP), KEYS)
+    choice = auto_choice(obj, folder, {})[0]
+    assert (Path(choice.checkpoint).name, choice.route) == ("cyprus.pt", "direct")
+    assert choice.score == min(v for (_, _, kind), v in models.SCORES.items() if kind == "cyprus")
+    obj, added = rigs.production_rig(str(CLIP), KEYS, "mixamo")
+    choice, mapping, _ = auto_choice(obj, folder, {})
+    assert (Path(choice.checkpoint).name, choice.route) == ("melody.pt", "positions") and mapping is not None
+    lines = [text for _, text in panel.rig_report(obj, s, prefs)]
+    assert lines[0].startswith("Model: melody.pt, through joint positions")
+    assert any(t.startswith(f"Left alone: {len(added)} bones: ") and "HandThumb1" in t for t in lines), lines
+    assert any("Keyed (Mixamo)" in t and "mixamorig:Hips" in t for t in lines), lines
+    assert choice.beats_blender == (choice.score < models.BEATS_BLENDER_BELOW)
+
+    bvh = tmp_path / "melody.bvh"
+    subprocess.run([str(KEYDANCE), "convert", str(REPO.parent / "shared" / "data" / "melody" / "DANCE_C_2"), "-o",
+                    str(bvh)], check=True, capture_output=True)
+    obj = rigs.import_clip(str(bvh), KEYS)
+    choice = auto_choice(obj, folder, {})[0]
+    assert (Path(choice.checkpoint).name, choice.route) == ("melody.pt", "direct")
+    said = any("No shipped model beats Blender" in t for _, t in panel.rig_report(obj, s, prefs))
+    assert said == (not choice.beats_blender)
+    (tmp_path / "empty").mkdir()
+    assert auto_choice(obj, str(tmp_path / "empty"), {})[0] is None
