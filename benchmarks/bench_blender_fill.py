@@ -2,11 +2,13 @@
 
 For each test clip and gap: the clip imported with Blender's BVH importer (the recording), its
 F-curves cut down to keys every GAP frames (Blender's default Bezier F-curves through the keyed
-rotations and locations: Blender's interpolation), then "Fill between keys" with the model the
-add-on picks (and any other model that can drive the armature). The mean joint error (cm, over the
-recording's joints and the in-between frames) of each against the recording.
+rotations and locations: Blender's interpolation), then "Fill between keys" with each shipped model
+that can drive the armature. The mean joint error (cm, over the recording's joints and the
+in-between frames) of each against the recording. The scores it writes are what the add-on picks
+its model by (the best at the armature's gap: the table's "model" column).
 
-    .venv-blender/bin/python benchmarks/bench_blender_fill.py [--gaps 30 60 120] [--out table.md]
+    .venv-blender/bin/python benchmarks/bench_blender_fill.py --out table.md \
+        --scores blender/keydance_blender/scores.toml
 
 Clips: the melody split's test clips (DANCE_C_8, DANCE_R_7, DANCE_W_10) through `keydance
 convert`, the Cyprus test clip (Andria_Afraid_v1, checkpoints/cyprus.pt's split) and a
@@ -78,8 +80,12 @@ def _build(case: str, keys, tmp: str):
     return obj, list(MELODY_JOINTS)
 
 
+KIND = {"Andria_Afraid_v1": "cyprus", "mixamo": "humanoid"}  # else a melody rig
+MODELS = {"Andria_Afraid_v1": ("cyprus.pt", "melody.pt")}  # else melody.pt
+
+
 def measure(case: str, gap: int, tmp: str, checkpoints) -> dict:
-    """{method: mean error cm} for one case and gap; checkpoints: '' (the add-on's choice) or paths."""
+    """{'blender': error, checkpoint file name: error} (mean cm) for one case and gap."""
     import bpy
 
     every = list(range(1, 1 + SPAN + 1))
@@ -93,49 +99,74 @@ def measure(case: str, gap: int, tmp: str, checkpoints) -> dict:
         if "blender" not in out:
             out["blender"] = float(np.linalg.norm(heads(obj, every, bones) - truth, axis=-1)[inside].mean())
         s = bpy.context.scene.keydance
-        s.checkpoint, s.bone_map, s.variants = ck, "", 1
+        s.checkpoint, s.bone_map, s.variants = str(ck), "", 1
         bpy.context.view_layer.objects.active = obj
-        if not ck:
-            from keydance_blender.choose import auto_choice
-
-            out["chosen"] = Path(auto_choice(obj, str(REPO / "checkpoints"), {})[0].checkpoint).name
         t = time.time()
         bpy.ops.keydance.fill_between_keys()
-        name = Path(ck).name if ck else "add-on's choice"
-        out[name] = float(np.linalg.norm(heads(obj, every, bones) - truth, axis=-1)[inside].mean())
-        print(f"  {case} gap {gap} {name}: {out[name]:.2f} cm (Blender {out['blender']:.2f}), "
+        out[ck.name] = float(np.linalg.norm(heads(obj, every, bones) - truth, axis=-1)[inside].mean())
+        print(f"  {case} gap {gap} {ck.name}: {out[ck.name]:.2f} cm (Blender {out['blender']:.2f}), "
               f"{time.time() - t:.0f} s", flush=True)
     return out
+
+
+def route(model: str, kind: str) -> str:
+    """The add-on's route for a chosen checkpoint (``choose.route``)."""
+    return "positions" if model == "melody.pt" and kind != "melody" else "direct"
+
+
+def write_scores(path: Path, results: dict, gaps) -> None:
+    """scores.toml: each (model, route, armature kind)'s fill / Blender at each gap, the mean over
+    that kind's clips."""
+    groups: dict = {}
+    for (case, gap), r in results.items():
+        kind = KIND.get(case, "melody")
+        for model, err in r.items():
+            if model != "blender":
+                groups.setdefault((model, route(model, kind), kind), {}).setdefault(gap, []).append(err / r["blender"])
+    lines = ["# fill error / Blender's interpolation error (mean over the clips), per gap between keys:",
+             "# written by `benchmarks/bench_blender_fill.py --scores` (docs/blender.md)"]
+    for (model, rt, kind), by_gap in sorted(groups.items()):
+        gs = [g for g in gaps if g in by_gap]
+        lines += ["", "[[score]]", f'model = "{model}"', f'route = "{rt}"', f'armature = "{kind}"',
+                  f"gaps = {gs}", "scores = [" + ", ".join(f"{np.mean(by_gap[g]):.3f}" for g in gs) + "]"]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def table(results: dict) -> str:
+    rows = ["| clip | gap | Blender (cm) | fill (cm) | fill / Blender | model (route) | other models (cm) |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
+    for (case, gap), r in results.items():
+        fills = {k: v for k, v in r.items() if k != "blender"}
+        best = min(fills, key=fills.get)
+        others = ", ".join(f"{k} {v:.2f}" for k, v in fills.items() if k != best) or "-"
+        rows.append(f"| {case} | {gap} | {r['blender']:.2f} | {fills[best]:.2f} | {fills[best] / r['blender']:.2f} | "
+                    f"{best} ({route(best, KIND.get(case, 'melody'))}) | {others} |")
+    return "\n".join(rows)
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--gaps", type=int, nargs="+", default=[30, 60, 120])
-    ap.add_argument("--cases", nargs="+", default=[*MELODY_TEST, "Andria_Afraid_v1", "mixamo"])
+    ap.add_argument("--cases", nargs="+", default=[*MELODY_TEST, "Andria_Afraid_v1", "mixamo"],
+                    help="clip names, 'mixamo', or BVH paths")
+    ap.add_argument("--models", nargs="+", metavar="CK", help="checkpoints/ files to fill with (default: each "
+                    "shipped model that can drive the case's armature)")
     ap.add_argument("--out", help="also write the Markdown table here")
-    ap.add_argument("--explicit", nargs="+", metavar="CK", help="only these checkpoints (file names in checkpoints/)")
+    ap.add_argument("--scores", help="write the add-on's scores.toml here")
     args = ap.parse_args(argv)
     _setup()
-    ck = REPO / "checkpoints"
-    models = {"Andria_Afraid_v1": ["", str(ck / "cyprus.pt"), str(ck / "melody.pt")]}
-    if args.explicit:
-        models = {c: [str(ck / m) for m in args.explicit] for c in args.cases}
-    rows = ["| clip | gap | Blender (cm) | fill (cm) | fill / Blender | model | other models (cm) |",
-            "| --- | --- | --- | --- | --- | --- | --- |"]
+    results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for case in args.cases:
+            names = args.models or MODELS.get(case, ("melody.pt",))
             for gap in args.gaps:
-                r = measure(case, gap, tmp, models.get(case, [""]))
-                chosen = r.pop("chosen", "?")
-                others = ", ".join(f"{k} {v:.2f}" for k, v in r.items() if k not in ("blender", "add-on's choice"))
-                fill = r.get("add-on's choice", min(v for k, v in r.items() if k != "blender"))
-                rows.append(f"| {case} | {gap} | {r['blender']:.2f} | {fill:.2f} | {fill / r['blender']:.2f} | "
-                            f"{chosen} | {others} |")
-                print(rows[-1], flush=True)
-    table = "\n".join(rows)
-    print(table)
+                results[case, gap] = measure(case, gap, tmp, [REPO / "checkpoints" / n for n in names])
+    text = table(results)
+    print(text)
     if args.out:
-        Path(args.out).write_text(table + "\n")
+        Path(args.out).write_text(text + "\n")
+    if args.scores:
+        write_scores(Path(args.scores), results, args.gaps)
 
 
 if __name__ == "__main__":

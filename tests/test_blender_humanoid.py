@@ -108,3 +108,18 @@ def test_melody_points_of_a_humanoid_have_the_melody_build():
         assert abs(ours[j] - theirs[j]) < 4.0, (name, ours[j], theirs[j])
     assert list(skel.parents) == mk.MELODY_PARENTS and list(skel.joints) == mk.MELODY_JOINTS
     assert np.isfinite(pts).all() and pts.shape == (cy.num_frames, 21, 3)
+
+
+def test_scores_by_the_nearest_gap(tmp_path):
+    """The add-on's scores file: each route's score at the measured gap nearest the armature's."""
+    models = _module("models")
+    path = tmp_path / "scores.toml"
+    path.write_text('[[score]]\nmodel = "m.pt"\nroute = "direct"\narmature = "cyprus"\n'
+                    "gaps = [30, 60, 120]\nscores = [1.1, 0.9, 0.8]\n")
+    scores = models.load_scores(str(path))
+    by_gap = scores["m.pt", "direct", "cyprus"]
+    assert [models.score_at(by_gap, g) for g in (5, 40, 45, 100, 400)] == [1.1, 1.1, 0.9, 0.8, 0.8]
+    assert models.score_at(None, 60) is None and models.load_scores(str(tmp_path / "none.toml")) == {}
+    shipped = models.load_scores()  # the benchmark's, shipped with the add-on
+    assert {k[2] for k in shipped} == {"melody", "cyprus", "humanoid"}
+    assert all(len(v) == 3 and all(0.2 < s < 3.0 for s in v.values()) for v in shipped.values())

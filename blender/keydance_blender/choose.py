@@ -66,12 +66,21 @@ def _humanoid(obj, renamed: dict[str, str]) -> tuple[BoneMapping | None, str]:
         return None, str(e)
 
 
+def key_gap(obj, scene) -> float:
+    """The median number of frames between the armature's keyed frames (60 with fewer than two)."""
+    from .fill import keyed_frames
+
+    frames = keyed_frames(obj, scene)
+    gaps = sorted(b - a for a, b in zip(frames, frames[1:]))
+    return float(gaps[len(gaps) // 2]) if gaps else 60.0
+
+
 def auto_choice(obj, folder: str, renamed: dict[str, str]) -> tuple[models.Choice | None, BoneMapping | None, str]:
-    """The best shipped model in ``folder`` for the armature, its body mapping (positions route)
-    and, when there is no model, why."""
+    """The best shipped model in ``folder`` for the armature at its keys' spacing, its body
+    mapping (positions route) and, when there is no model, why."""
     mapping, why = _humanoid(obj, renamed)
     bones = [renamed.get(b.name, b.name) for b in obj.data.bones]
-    found = models.candidates(folder, bones, mapping is not None)
+    found = models.candidates(folder, bones, mapping is not None, key_gap(obj, bpy.context.scene))
     if not found:
         if not os.path.isdir(folder):
             return None, None, f"no models folder at {folder or '(empty)'} (add-on preferences)"

@@ -5,13 +5,17 @@ skeleton's joints, one for one (with a bone map's names), and *through joint pos
 (``retarget``) when it is a model of the melody points and the armature is a humanoid
 (``humanoid.map_bones``). Each route's score is its fill's mean world joint error over the
 in-between frames against the recording, as a share of Blender's own interpolation of the same
-keys (keys every 60 and 120 frames, averaged), from ``benchmarks/bench_blender_fill.py``
-(docs/blender.md): lower is better, and 1.0 or more does not beat Blender.
+keys, at keys every 30, 60 and 120 frames (``scores.toml``, written by
+``benchmarks/bench_blender_fill.py --scores``; docs/blender.md): lower is better, and 1.0 or more
+does not beat Blender. An armature's score is the one at the measured gap nearest its own (the
+median gap between its keyed frames).
 """
 
 from __future__ import annotations
 
+import math
 import os
+import tomllib
 from collections.abc import Collection
 from dataclasses import dataclass
 
@@ -22,15 +26,27 @@ CYPRUS_JOINTS = ("Hips", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "Rig
                  "RightForeArm", "RightHand", "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "Neck", "Head")
 #: shipped file -> its skeleton's joints
 SHIPPED = {"melody.pt": tuple(MELODY_JOINTS), "cyprus.pt": CYPRUS_JOINTS}
-#: (file, route, armature kind) -> score, from the benchmark's table in docs/blender.md
-#: (the melody rig: the three melody test clips; cyprus: Andria_Afraid_v1; humanoid: the Mixamo-named
-#: armature built from it)
-SCORES = {
-    ("melody.pt", "direct", "melody"): 1.00,
-    ("melody.pt", "positions", "cyprus"): 0.97,
-    ("melody.pt", "positions", "humanoid"): 0.96,
-    ("cyprus.pt", "direct", "cyprus"): 0.93,
-}
+SCORES_FILE = os.path.join(os.path.dirname(__file__), "scores.toml")
+
+
+def load_scores(path: str = SCORES_FILE) -> dict[tuple[str, str, str], dict[int, float]]:
+    """(file, route, armature kind) -> {gap: score}; {} without the file."""
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except (OSError, tomllib.TOMLDecodeError):
+        return {}
+    return {(r["model"], r["route"], r["armature"]): dict(zip(r["gaps"], r["scores"])) for r in doc.get("score", [])}
+
+
+def score_at(scores: dict[int, float] | None, gap: float) -> float | None:
+    """The score at the measured gap nearest ``gap`` (on a log scale)."""
+    if not scores:
+        return None
+    near = min(scores, key=lambda g: abs(math.log(g) - math.log(max(gap, 1.0))))
+    return scores[near]
+
+
 #: a score above this is within the spread between clips of Blender's own: no gain to show
 BEATS_BLENDER_BELOW = 0.98
 
@@ -40,6 +56,7 @@ class Choice:
     checkpoint: str  # path
     route: str  # "direct" or "positions"
     score: float | None  # share of Blender's interpolation error (None: not measured)
+    gap: float = 60.0  # the armature's keys are this many frames apart (median)
 
     @property
     def beats_blender(self) -> bool:
@@ -47,7 +64,8 @@ class Choice:
 
     def describe(self) -> str:
         how = "joint for joint" if self.route == "direct" else "through joint positions"
-        score = "not measured" if self.score is None else f"{self.score:.2f} of Blender's error"
+        score = ("not measured" if self.score is None
+                 else f"{self.score:.2f} of Blender's error at keys {self.gap:g} frames apart")
         return f"{os.path.basename(self.checkpoint)}, {how} ({score})"
 
 
@@ -72,10 +90,11 @@ def armature_kind(bones: Collection[str]) -> str:
     return "cyprus" if set(bones) == set(CYPRUS_JOINTS) else "humanoid"
 
 
-def candidates(folder: str, bones: Collection[str], humanoid: bool) -> list[Choice]:
+def candidates(folder: str, bones: Collection[str], humanoid: bool, gap: float = 60.0) -> list[Choice]:
     """The shipped models in ``folder`` that can drive an armature with these (renamed) bones,
-    best first."""
+    best first at keys ``gap`` frames apart."""
     kind = armature_kind(bones)
+    scores = load_scores()
     out = []
     for name, joints in SHIPPED.items():
         path = os.path.join(folder, name)
@@ -84,5 +103,5 @@ def candidates(folder: str, bones: Collection[str], humanoid: bool) -> list[Choi
         direct = drives_directly(joints, bones) or (kind == "melody" and name == "melody.pt")
         routes = (["direct"] if direct else []) + (["positions"] if humanoid and name == "melody.pt"
                                                      and kind != "melody" else [])
-        out += [Choice(path, r, SCORES.get((name, r, kind))) for r in routes]
+        out += [Choice(path, r, score_at(scores.get((name, r, kind)), gap), gap) for r in routes]
     return sorted(out, key=lambda c: (c.score is None, c.score if c.score is not None else 0.0))

@@ -353,7 +353,7 @@ def _zip_addon(out: Path) -> Path:
 
     src = ADDON_PARENT / "keydance_blender"
     with zipfile.ZipFile(out, "w") as z:
-        for f in sorted(src.glob("*.py")) + [src / "blender_manifest.toml"]:
+        for f in sorted(src.glob("*.py")) + sorted(src.glob("*.toml")):
             z.write(f, f.name)
     return out
 

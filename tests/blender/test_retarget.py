@@ -159,7 +159,7 @@ def test_the_best_shipped_model_by_default(addon, tmp_path):
     alone, and says when no shipped model beats Blender's own interpolation (the melody rig)."""
     import rigs
     from keydance_blender import models, panel
-    from keydance_blender.choose import auto_choice
+    from keydance_blender.choose import auto_choice, key_gap
 
     s = _settings()
     prefs = bpy.context.preferences.addons["keydance_blender"].preferences
@@ -167,7 +167,9 @@ def test_the_best_shipped_model_by_default(addon, tmp_path):
     obj = rigs.import_clip(str(CLIP), KEYS)
     choice = auto_choice(obj, folder, {})[0]
     assert (Path(choice.checkpoint).name, choice.route) == ("cyprus.pt", "direct")
-    assert choice.score == min(v for (_, _, kind), v in models.SCORES.items() if kind == "cyprus")
+    gap = key_gap(obj, bpy.context.scene)
+    scores = models.load_scores()
+    assert choice.score == min(models.score_at(v, gap) for (_, _, kind), v in scores.items() if kind == "cyprus")
     obj, added = rigs.production_rig(str(CLIP), KEYS, "mixamo")
     choice, mapping, _ = auto_choice(obj, folder, {})
     assert (Path(choice.checkpoint).name, choice.route) == ("melody.pt", "positions") and mapping is not None
@@ -187,3 +189,24 @@ def test_the_best_shipped_model_by_default(addon, tmp_path):
     assert said == (not choice.beats_blender)
     (tmp_path / "empty").mkdir()
     assert auto_choice(obj, str(tmp_path / "empty"), {})[0] is None
+
+
+def test_variants_through_joint_positions(addon):
+    """Two variants on the Mixamo armature: two new actions that differ between the keys, the same
+    on them, and the original action kept."""
+    import rigs
+
+    obj, added = rigs.production_rig(str(CLIP), (1, 41, 81), "mixamo")
+    s = _settings()
+    s.variants = 2
+    original, before = obj.animation_data.action, _snapshot(obj)
+    assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
+    hips = ["mixamorig:Hips", "mixamorig:LeftHand", "mixamorig:RightFoot"]
+    poses = []
+    for k in range(2):
+        obj.animation_data.action = bpy.data.actions[f"{original.name}.keydance.v{k}"]
+        poses.append(_heads(obj, range(1, 82), hips))
+    apart = np.linalg.norm(poses[0] - poses[1], axis=-1)
+    assert apart[[0, 40, 80]].max() < 1e-3 and apart.mean() > 0.5, apart.mean()
+    obj.animation_data.action = original
+    assert _snapshot(obj) == before
