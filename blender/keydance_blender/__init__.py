@@ -6,6 +6,7 @@ Blender's own Python needs nothing beyond what Blender ships. See blender/README
 
 from __future__ import annotations
 
+import os
 import shutil
 
 import bpy
@@ -107,7 +108,7 @@ class KEYDANCE_OT_fill(bpy.types.Operator):
             return {'CANCELLED'}
         finally:
             wm.progress_end()
-        self.report({'INFO'}, f"keydance filled {', '.join(written)}")
+        self.report({'INFO'}, f"keydance filled {', '.join(written)} with {os.path.basename(req.checkpoint)}")
         return {'FINISHED'}
 
 

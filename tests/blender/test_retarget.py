@@ -133,6 +133,28 @@ def test_too_few_mappable_bones(addon):
     _cancelled_unchanged(obj, r"too few humanoid bones.*no bone for LeftHand, RightForeArm")
 
 
+def test_a_bone_map_names_what_the_tables_do_not(addon, tmp_path):
+    """Bones named otherwise (a left hand and a right forearm no table knows): a bone map of
+    joint = "bone" pairs maps them, and the fill keys them."""
+    import rigs
+
+    obj, _ = rigs.production_rig(str(CLIP), KEYS, "mixamo")
+    s = _settings()
+    for name in ("mixamorig:LeftHand", "mixamorig:RightForeArm"):
+        obj.data.bones[name].name = name.replace("mixamorig:", "custom_")
+    (tmp_path / "map.toml").write_text('[bones]\nLeftHand = "custom_LeftHand"\nRightForeArm = "custom_RightForeArm"\n')
+    s.bone_map = str(tmp_path / "map.toml")
+    before = _heads(obj, range(1, 162), ["custom_RightForeArm", "custom_LeftHand"])
+    assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
+    from keydance_blender.fill import action_fcurves
+
+    keyed = {round(kp.co.x) for fc in action_fcurves(obj) if '"custom_RightForeArm"' in fc.data_path
+             for kp in fc.keyframe_points}
+    assert set(range(1, 162)) <= keyed  # the mapped forearm is keyed on every frame
+    moved = np.linalg.norm(_heads(obj, range(1, 162), ["custom_RightForeArm", "custom_LeftHand"]) - before, axis=-1)
+    assert moved.mean() > 1.0, moved.mean()
+
+
 def test_bone_map_naming_a_missing_bone(addon, tmp_path):
     import rigs
 
