@@ -81,7 +81,7 @@ def _build(case: str, keys, tmp: str):
 
 
 KIND = {"Andria_Afraid_v1": "cyprus", "mixamo": "humanoid"}  # else a melody rig
-MODELS = {"Andria_Afraid_v1": ("cyprus.pt", "melody.pt")}  # else melody.pt
+MODELS = {"Andria_Afraid_v1": ("cyprus.pt", "melody.pt"), "mixamo": ("melody.pt", "cyprus.pt")}  # else melody.pt
 
 
 def measure(case: str, gap: int, tmp: str, checkpoints) -> dict:
@@ -111,7 +111,8 @@ def measure(case: str, gap: int, tmp: str, checkpoints) -> dict:
 
 def route(model: str, kind: str) -> str:
     """The add-on's route for a chosen checkpoint (``choose.route``)."""
-    return "positions" if model == "melody.pt" and kind != "melody" else "direct"
+    skeleton = model.removesuffix(".pt")
+    return "positions" if kind not in (skeleton, "melody") else "direct"
 
 
 def write_scores(path: Path, results: dict, gaps) -> None:

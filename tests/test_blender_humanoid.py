@@ -123,3 +123,20 @@ def test_scores_by_the_nearest_gap(tmp_path):
     shipped = models.load_scores()  # the benchmark's, shipped with the add-on
     assert {k[2] for k in shipped} == {"melody", "cyprus", "humanoid"}
     assert all(len(v) == 3 and all(0.2 < s < 3.0 for s in v.values()) for v in shipped.values())
+
+
+@needs_data
+def test_cyprus_joints_of_a_humanoid_spine():
+    """The Cyprus clip's own hips-to-neck chain as a rig's spine: its five spine joints come back
+    where they are (the fractions are the Cyprus skeleton's)."""
+    from keydance.io import load_motion
+
+    mk = _module("markers")
+    cy = load_motion(REPO.parent / "shared" / "data" / "cyprus" / "authors-23joint" / "Sophie_Sad.bvh")
+    p = {j: cy.select([j])[:, 0] for j in cy.skeleton.joints}
+    spine = cy.select(["Hips", "Spine", "Spine2", "Spine4", "Neck"])  # a rig with three spine bones
+    pts = mk.to_cyprus(p, spine)
+    assert pts.shape == (cy.num_frames, 24, 3)
+    assert np.allclose(pts, cy.select(mk.CYPRUS_JOINTS)[:, :], atol=3.0)
+    full = mk.to_cyprus(p, cy.select(["Hips", "Spine", "Spine1", "Spine2", "Spine3", "Spine4", "Neck"]))
+    assert np.abs(full - cy.select(mk.CYPRUS_JOINTS)).max() < 0.05

@@ -12,8 +12,8 @@ import bpy
 
 from . import models
 from .bonemap import FillError, parse_bone_map
-from .humanoid import JOINTS, BoneMapping
-from .markers import MELODY_JOINTS
+from .humanoid import JOINTS, BoneMapping, map_bones
+from .markers import SKELETONS
 from .retarget import armature_mapping
 
 
@@ -22,6 +22,7 @@ class Route:
     checkpoint: str  # the model's path
     mapping: BoneMapping | None  # the body's bones for the positions route; None: the direct route
     renamed: dict[str, str]  # the bone map's {bone: joint}
+    skeleton: str = ""  # the model's skeleton (``markers.SKELETONS``), for the positions route
 
 
 def load_bone_map(path: str, obj, joints=None) -> dict[str, str]:
@@ -96,13 +97,24 @@ def route(obj, req) -> Route:
         choice, mapping, why = auto_choice(obj, folder, renamed)
         if choice is None:
             raise FillError(why)
-        return Route(choice.checkpoint, mapping, renamed)
+        return Route(choice.checkpoint, mapping, renamed, choice.skeleton)
     checkpoint = bpy.path.abspath(req.checkpoint)
     if not os.path.isfile(checkpoint):
         raise FillError(f"checkpoint not found: {checkpoint}")
     joints = checkpoint_joints(req.executable, checkpoint)
-    bones = [b.name for b in obj.data.bones]
-    if joints is not None and set(joints) == set(MELODY_JOINTS) and models.armature_kind(bones) != "melody":
+    raw = load_bone_map(req.bone_map, obj)
+    names = [raw.get(b.name, b.name) for b in obj.data.bones]
+    skeleton = next((n for n, k in SKELETONS.items() if joints is not None and set(joints) == set(k.joints)), None)
+    if skeleton is not None and models.armature_kind(names) not in (skeleton, "melody") and _named_humanoid(obj, raw):
         renamed = load_bone_map(req.bone_map, obj, JOINTS)
-        return Route(checkpoint, armature_mapping(obj, renamed), renamed)
+        return Route(checkpoint, armature_mapping(obj, renamed), renamed, skeleton)
     return Route(checkpoint, None, load_bone_map(req.bone_map, obj, joints if req.bone_map else None))
+
+
+def _named_humanoid(obj, renamed: dict[str, str]) -> bool:
+    """Enough of the armature's bones have humanoid names to go through joint positions."""
+    try:
+        map_bones([b.name for b in obj.data.bones], {}, obj.name, renamed)
+    except FillError:
+        return False
+    return True

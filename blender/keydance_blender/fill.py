@@ -327,7 +327,8 @@ def generate(context, obj, req: Request, frames: list[int], step) -> tuple[list[
             return _direct_poses(context, obj, req, frames, route.renamed, tmp, step), None, set()
         def run(keys, key_frames, out):
             run_keydance(req, keys, key_frames, out)
-        poses = retarget.generate(context, obj, route.mapping, tmp, frames, run, y_up_matrix(), req.variants, step)
+        poses = retarget.generate(context, obj, route.mapping, tmp, frames, run, y_up_matrix(), req.variants, step,
+                                  route.skeleton)
     solver_bones = retarget.Solver(obj, route.mapping).keyed_bones
     hips = obj.pose.bones[route.mapping.joints["Hips"]]
     return poses, solver_bones, {_bone_path(hips, "location")}

@@ -19,13 +19,12 @@ import tomllib
 from collections.abc import Collection
 from dataclasses import dataclass
 
-from .markers import MELODY_JOINTS
+from .markers import CYPRUS_JOINTS, MELODY_JOINTS, SKELETONS
 
-CYPRUS_JOINTS = ("Hips", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "RightUpLeg", "RightLeg", "RightFoot",
-                 "RightToeBase", "Spine", "Spine1", "Spine2", "Spine3", "Spine4", "RightShoulder", "RightArm",
-                 "RightForeArm", "RightHand", "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "Neck", "Head")
-#: shipped file -> its skeleton's joints
-SHIPPED = {"melody.pt": tuple(MELODY_JOINTS), "cyprus.pt": CYPRUS_JOINTS}
+#: shipped file -> its skeleton (``markers.SKELETONS``)
+SHIPPED = {"melody.pt": "melody", "cyprus.pt": "cyprus"}
+
+
 SCORES_FILE = os.path.join(os.path.dirname(__file__), "scores.toml")
 
 
@@ -57,6 +56,7 @@ class Choice:
     route: str  # "direct" or "positions"
     score: float | None  # share of Blender's interpolation error (None: not measured)
     gap: float = 60.0  # the armature's keys are this many frames apart (median)
+    skeleton: str = ""  # the model's skeleton (``markers.SKELETONS``), for the positions route
 
     @property
     def beats_blender(self) -> bool:
@@ -96,12 +96,12 @@ def candidates(folder: str, bones: Collection[str], humanoid: bool, gap: float =
     kind = armature_kind(bones)
     scores = load_scores()
     out = []
-    for name, joints in SHIPPED.items():
+    for name, skeleton in SHIPPED.items():
         path = os.path.join(folder, name)
         if not os.path.isfile(path):
             continue
-        direct = drives_directly(joints, bones) or (kind == "melody" and name == "melody.pt")
-        routes = (["direct"] if direct else []) + (["positions"] if humanoid and name == "melody.pt"
-                                                     and kind != "melody" else [])
-        out += [Choice(path, r, score_at(scores.get((name, r, kind)), gap), gap) for r in routes]
+        direct = drives_directly(SKELETONS[skeleton].joints, bones) or kind == skeleton
+        routes = (["direct"] if direct else []) + (["positions"] if humanoid and not direct and kind != "melody"
+                                                     else [])
+        out += [Choice(path, r, score_at(scores.get((name, r, kind)), gap), gap, skeleton) for r in routes]
     return sorted(out, key=lambda c: (c.score is None, c.score if c.score is not None else 0.0))

@@ -1,20 +1,21 @@
-"""A fill through joint positions: any humanoid armature, driven by a model of joint positions.
+"""A fill through joint positions: any humanoid armature, driven by a shipped model (melody or Cyprus).
 
 The armature's body joints (``humanoid.map_bones``) are read at every frame of the keyed range,
 as Blender interpolates the keys, scaled by the rig's size to the model's and written as the
-model's points (``markers.to_melody``) to an .npz that ``keydance synthesize`` reads. keydance's
-points come back as targets, and each frame's pose is solved in armature space with Blender's
-mathutils, parents before children, starting from the armature's own pose at that frame:
+model's skeleton (``markers.to_points``: the melody points, or the Cyprus joints) to an .npz that
+``keydance synthesize`` reads. keydance's joints come back as targets, and each frame's pose is
+solved in armature space with Blender's mathutils, parents before children, starting from the
+armature's own pose at that frame:
 
 - the hips bone moves its head onto its target and turns (least squares) towards the hips and
   shoulders;
 - the spine bones between the hips and the shoulders share the turn that brings the shoulders
   onto theirs, each a fraction of what remains;
-- every other mapped bone (clavicle, upper arm, forearm, thigh, shin, foot) swings by the least
-  rotation that aims it at its next joint's target, so it keeps the twist it had.
+- every other mapped bone (clavicle, upper arm, forearm, thigh, shin, foot, neck) swings by the
+  least rotation that aims it at its next joint's target, so it keeps the twist it had.
 
 Bones with no joint (hands' fingers, twist bones, props, controls) keep their own animation: the
-fill keys only the hips, the spine and the limbs' mapped bones, and only between the keyed frames.
+fill keys only the hips, the spine and the mapped bones, and only between the keyed frames.
 """
 
 from __future__ import annotations
@@ -28,13 +29,11 @@ from . import markers
 from .humanoid import BoneMapping, check_mapping, map_bones
 
 #: each aimed joint and the joint it aims at
-AIM = {s + a: s + b for s in ("Left", "Right") for a, b in (
+AIM = {**{s + a: s + b for s in ("Left", "Right") for a, b in (
     ("UpLeg", "Leg"), ("Leg", "Foot"), ("Foot", "ToeBase"), ("Shoulder", "Arm"), ("Arm", "ForeArm"),
-    ("ForeArm", "Hand"))}
+    ("ForeArm", "Hand"))}, "Neck": "Head"}
 HIPS_TURN = ("LeftUpLeg", "RightUpLeg", "LeftArm", "RightArm")  # what the hips turn towards
 SHOULDERS = ("LeftArm", "RightArm")  # what the spine turns towards
-#: the melody model's legs, hip to knee to ankle (cm: the medians of the melody clips' bones)
-MODEL_LEG_CM = 88.6
 
 
 def armature_mapping(obj, renamed: dict[str, str]) -> BoneMapping:
@@ -55,22 +54,29 @@ def leg_length(obj, mapping: BoneMapping) -> float:
                for s in ("Left", "Right")) / 2
 
 
-def joint_positions(context, obj, mapping: BoneMapping, first: int, last: int, to_model: Matrix) -> dict:
-    """{joint: (T, 3)} the mapped joints' heads over frames first..last, in the model's world
-    (``to_model``: armature space -> keydance cm, Y up, scaled to the model's size)."""
+def joint_positions(context, obj, mapping: BoneMapping, first: int, last: int, to_model: Matrix) -> tuple:
+    """({joint: (T, 3)} the mapped joints' heads over frames first..last, (T, n, 3) the spine from
+    the hips through the spine bones' heads to the neck), in the model's world (``to_model``:
+    armature space -> keydance cm, Y up, scaled to the model's size)."""
     out = {j: [] for j in mapping.joints}
+    spine = []
+    chain = [mapping.joints["Hips"], *mapping.spine]
+    top = obj.pose.bones[mapping.joints["Neck"]] if "Neck" in mapping.joints else None
     for f in range(first, last + 1):
         context.scene.frame_set(f)
         for j, b in mapping.joints.items():
             out[j].append(tuple(to_model @ obj.pose.bones[b].head))
-    return {j: np.array(v, float) for j, v in out.items()}
+        end = top.head if top is not None else obj.pose.bones[chain[-1]].tail
+        spine.append([tuple(to_model @ obj.pose.bones[b].head) for b in chain] + [tuple(to_model @ end)])
+    return {j: np.array(v, float) for j, v in out.items()}, np.array(spine, float)
 
 
-def write_points(path: str, points: np.ndarray, fps: float) -> None:
-    """keydance's .npz layout of a points motion: positions (T, J, 3) cm, joints, parents, fps."""
+def write_points(path: str, points: np.ndarray, fps: float, skeleton: str = "melody") -> None:
+    """keydance's .npz layout of positions: positions (T, J, 3) cm, joints, parents, fps."""
+    skel = markers.SKELETONS[skeleton]
     with open(path, "wb") as fh:
-        np.savez(fh, positions=points.astype(np.float64), joints=np.array(markers.MELODY_JOINTS),
-                 parents=np.array(markers.MELODY_PARENTS, np.int64), fps=np.float64(fps))
+        np.savez(fh, positions=points.astype(np.float64), joints=np.array(skel.joints),
+                 parents=np.array(skel.parents, np.int64), fps=np.float64(fps))
 
 
 def read_points(path: str) -> tuple[np.ndarray, list[str]]:
@@ -174,17 +180,15 @@ class Solver:
 
 
 def solve_frames(context, obj, mapping: BoneMapping, points: np.ndarray, joints: list[str], first: int,
-                 frames: list[int], from_model: Matrix, progress=None) -> dict:
+                 frames: list[int], from_model: Matrix, skeleton: str = "melody") -> dict:
     """{frame: {bone: armature-space matrix}} for frames (scene frames; row f - first of points)."""
     solver = Solver(obj, mapping)
-    goals = markers.targets(points, joints)
+    goals = markers.SKELETONS[skeleton].targets(points, joints)
     poses = {}
-    for k, f in enumerate(frames):
+    for f in frames:
         context.scene.frame_set(f)
         targets = {j: from_model @ Vector(goals[j][f - first]) for j in goals if j in mapping.joints}
         poses[f] = solver.solve(targets)
-        if progress is not None:
-            progress(k)
     return poses
 
 
@@ -197,15 +201,15 @@ def size_matrices(obj, mapping: BoneMapping, y_up: Matrix, model_leg_cm: float) 
 
 
 def generate(context, obj, mapping: BoneMapping, tmp: str, frames: list[int], run, y_up: Matrix,
-             variants: int, step) -> list[dict]:
-    """The positions route end to end: the armature's joints out as points, ``run(keys, frames,
-    out)`` (keydance synthesize), and each variant's poses {frame: {bone: matrix}} back."""
+             variants: int, step, skeleton: str = "melody") -> list[dict]:
+    """The positions route end to end: the armature's joints out as ``skeleton``'s, ``run(keys,
+    frames, out)`` (keydance synthesize), and each variant's poses {frame: {bone: matrix}} back."""
     keys, out = os.path.join(tmp, "keys.npz"), os.path.join(tmp, "out.npz")
-    to_model, from_model = size_matrices(obj, mapping, y_up, MODEL_LEG_CM)
+    to_model, from_model = size_matrices(obj, mapping, y_up, markers.SKELETONS[skeleton].leg_cm)
     first, last = frames[0], frames[-1]
-    joints = joint_positions(context, obj, mapping, first, last, to_model)
+    joints, spine = joint_positions(context, obj, mapping, first, last, to_model)
     fps = context.scene.render.fps / context.scene.render.fps_base
-    write_points(keys, markers.to_melody(joints), fps)
+    write_points(keys, markers.to_points(skeleton, joints, spine), fps, skeleton)
     step(5)
     run(keys, frames, out)
     step(50)
@@ -214,6 +218,6 @@ def generate(context, obj, mapping: BoneMapping, tmp: str, frames: list[int], ru
     poses = []
     for k in range(variants):
         points, names = read_points(out if k == 0 else f"{stem}-v{k}{ext}")
-        poses.append(solve_frames(context, obj, mapping, points, names, first, inside, from_model))
+        poses.append(solve_frames(context, obj, mapping, points, names, first, inside, from_model, skeleton))
     step(60)
     return poses

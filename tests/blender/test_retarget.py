@@ -68,16 +68,18 @@ def _cli(obj, mapping, tmp_path):
     ({joint: (T, 3) cm in the model's world}, to_model)."""
     from keydance_blender import fill, markers, retarget
 
-    to_model, _ = retarget.size_matrices(obj, mapping, fill.y_up_matrix(), retarget.MODEL_LEG_CM)
-    joints = retarget.joint_positions(bpy.context, obj, mapping, KEYS[0], KEYS[-1], to_model)
+    melody = markers.SKELETONS["melody"]
+    to_model, _ = retarget.size_matrices(obj, mapping, fill.y_up_matrix(), melody.leg_cm)
+    joints, _ = retarget.joint_positions(bpy.context, obj, mapping, KEYS[0], KEYS[-1], to_model)
     keys, out = tmp_path / "keys.npz", tmp_path / "cli.npz"
-    retarget.write_points(str(keys), markers.to_melody(joints), 30.0)
+    fps = bpy.context.scene.render.fps / bpy.context.scene.render.fps_base
+    retarget.write_points(str(keys), markers.to_melody(joints), fps)
     cmd = [str(KEYDANCE), "synthesize", "--checkpoint", str(REPO / "checkpoints" / "melody.pt"), "--keyframes",
            *[f"{keys}@{k - KEYS[0]}" for k in KEYS], "--lengths", "60", "100", "--trajectory", "clip",
            "--velocity-scale", "1.0", "--out", str(out)]
     done = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    return markers.targets(*retarget.read_points(str(out))), to_model
+    return melody.targets(*retarget.read_points(str(out))), to_model
 
 
 @pytest.mark.parametrize("style", ["mixamo", "rigify"])
@@ -176,9 +178,9 @@ def test_non_humanoid_armature(addon):
 
 
 def test_the_best_shipped_model_by_default(addon, tmp_path):
-    """An empty Checkpoint: the Cyprus armature gets cyprus.pt joint for joint, the Mixamo one
-    melody.pt through joint positions; the panel names the model, the keyed bones and the ones left
-    alone, and says when no shipped model beats Blender's own interpolation (the melody rig)."""
+    """An empty Checkpoint: the Cyprus armature gets its own model joint for joint, the Mixamo one
+    the best-scoring shipped model through joint positions; the panel names the model, the keyed
+    bones and the ones left alone, and says when no shipped model beats Blender's own interpolation."""
     import rigs
     from keydance_blender import models, panel
     from keydance_blender.choose import auto_choice, key_gap
@@ -187,19 +189,23 @@ def test_the_best_shipped_model_by_default(addon, tmp_path):
     prefs = bpy.context.preferences.addons["keydance_blender"].preferences
     folder = str(REPO / "checkpoints")
     obj = rigs.import_clip(str(CLIP), KEYS)
-    choice = auto_choice(obj, folder, {})[0]
-    assert (Path(choice.checkpoint).name, choice.route) == ("cyprus.pt", "direct")
     gap = key_gap(obj, bpy.context.scene)
-    scores = models.load_scores()
-    assert choice.score == min(models.score_at(v, gap) for (_, _, kind), v in scores.items() if kind == "cyprus")
+    assert gap == 100  # keys 60 and 100 apart: the median
+    found = models.candidates(folder, [b.name for b in obj.data.bones], True, gap)
+    assert {(Path(c.checkpoint).name, c.route) for c in found} == {("cyprus.pt", "direct"), ("melody.pt", "positions")}
+    assert auto_choice(obj, folder, {})[0] == found[0] and found[0].score == min(c.score for c in found)
+
     obj, added = rigs.production_rig(str(CLIP), KEYS, "mixamo")
     choice, mapping, _ = auto_choice(obj, folder, {})
-    assert (Path(choice.checkpoint).name, choice.route) == ("melody.pt", "positions") and mapping is not None
+    found = models.candidates(folder, [b.name for b in obj.data.bones], True, gap)
+    assert {c.route for c in found} == {"positions"} and len(found) == 2  # both shipped models
+    assert choice == found[0] and choice.score == min(c.score for c in found) and mapping is not None
     lines = [text for _, text in panel.rig_report(obj, s, prefs)]
-    assert lines[0].startswith("Model: melody.pt, through joint positions")
+    assert lines[0].startswith(f"Model: {Path(choice.checkpoint).name}, through joint positions")
     assert any(t.startswith(f"Left alone: {len(added)} bones: ") and "HandThumb1" in t for t in lines), lines
     assert any("Keyed (Mixamo)" in t and "mixamorig:Hips" in t for t in lines), lines
-    assert choice.beats_blender == (choice.score < models.BEATS_BLENDER_BELOW)
+    said = any("No shipped model beats Blender" in t for t in lines)
+    assert said == (choice.score >= models.BEATS_BLENDER_BELOW)
 
     bvh = tmp_path / "melody.bvh"
     subprocess.run([str(KEYDANCE), "convert", str(REPO.parent / "shared" / "data" / "melody" / "DANCE_C_2"), "-o",
