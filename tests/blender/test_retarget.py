@@ -63,32 +63,37 @@ def _heads(obj, frames, bones):
     return np.array(out)
 
 
-def _cli(obj, mapping, tmp_path):
-    """The request through `keydance synthesize` on the points the add-on sends, mapped joints only:
+def _cli(obj, mapping, tmp_path, checkpoint: Path, skeleton: str):
+    """The request through `keydance synthesize` on the joints the add-on sends, mapped joints only:
     ({joint: (T, 3) cm in the model's world}, to_model)."""
     from keydance_blender import fill, markers, retarget
 
-    melody = markers.SKELETONS["melody"]
-    to_model, _ = retarget.size_matrices(obj, mapping, fill.y_up_matrix(), melody.leg_cm)
-    joints, _ = retarget.joint_positions(bpy.context, obj, mapping, KEYS[0], KEYS[-1], to_model)
+    skel = markers.SKELETONS[skeleton]
+    to_model, _ = retarget.size_matrices(obj, mapping, fill.y_up_matrix(), skel.leg_cm)
+    joints, spine = retarget.joint_positions(bpy.context, obj, mapping, KEYS[0], KEYS[-1], to_model)
     keys, out = tmp_path / "keys.npz", tmp_path / "cli.npz"
     fps = bpy.context.scene.render.fps / bpy.context.scene.render.fps_base
-    retarget.write_points(str(keys), markers.to_melody(joints), fps)
-    cmd = [str(KEYDANCE), "synthesize", "--checkpoint", str(REPO / "checkpoints" / "melody.pt"), "--keyframes",
+    retarget.write_points(str(keys), markers.to_points(skeleton, joints, spine), fps, skeleton)
+    cmd = [str(KEYDANCE), "synthesize", "--checkpoint", str(checkpoint), "--keyframes",
            *[f"{keys}@{k - KEYS[0]}" for k in KEYS], "--lengths", "60", "100", "--trajectory", "clip",
            "--velocity-scale", "1.0", "--out", str(out)]
     done = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    return melody.targets(*retarget.read_points(str(out))), to_model
+    return skel.targets(*retarget.read_points(str(out))), to_model
 
 
-@pytest.mark.parametrize("style", ["mixamo", "rigify"])
-def test_production_rig_filled_without_a_bone_map(addon, tmp_path, style):
+@pytest.mark.parametrize(("style", "model"), [("mixamo", ""), ("rigify", ""), ("mixamo", "melody.pt"),
+                                              ("rigify", "cyprus.pt")])
+def test_production_rig_filled_without_a_bone_map(addon, tmp_path, style, model):
+    """Filled by the model the add-on picks (model ''), or by each shipped model through joint positions."""
     import rigs
-    from keydance_blender import retarget
+    from keydance_blender import models, retarget
+    from keydance_blender.choose import auto_choice
 
     obj, added = rigs.production_rig(str(CLIP), KEYS, style)
-    _settings()
+    s = _settings()
+    s.checkpoint = str(REPO / "checkpoints" / model) if model else ""
+    checkpoint = Path(s.checkpoint or auto_choice(obj, str(REPO / "checkpoints"), {})[0].checkpoint)
     mapping = retarget.armature_mapping(obj, {})
     assert mapping.convention == {"mixamo": "Mixamo", "rigify": "Rigify"}[style]
     assert not set(added) & (set(mapping.joints.values()) | set(mapping.spine))
@@ -96,7 +101,7 @@ def test_production_rig_filled_without_a_bone_map(addon, tmp_path, style):
     named = list(mapping.joints.values())
     before, extras = _heads(obj, frames, named), _snapshot(obj, added)
     keyed_before = {k: [p for p in v if round(p[0]) in KEYS] for k, v in _snapshot(obj).items()}
-    ref, to_model = _cli(obj, mapping, tmp_path)
+    ref, to_model = _cli(obj, mapping, tmp_path, checkpoint, models.SHIPPED[checkpoint.name])
 
     assert bpy.ops.keydance.fill_between_keys() == {'FINISHED'}
     after = _heads(obj, frames, named)
@@ -113,7 +118,7 @@ def test_production_rig_filled_without_a_bone_map(addon, tmp_path, style):
            for j in ref}
     mean = float(np.mean(list(err.values())))
     assert mean < 3.0, err
-    print(f"{style}: moved {moved:.2f} cm from Blender's; mapped joints vs CLI {mean:.2f} cm mean "
+    print(f"{style}, {checkpoint.name}: moved {moved:.2f} cm from Blender's; mapped joints vs CLI {mean:.2f} cm mean "
           f"(worst {max(err, key=err.get)} {max(err.values()):.2f})")
 
 
