@@ -67,11 +67,12 @@ def _humanoid(obj, renamed: dict[str, str]) -> tuple[BoneMapping | None, str]:
         return None, str(e)
 
 
-def key_gap(obj, scene) -> float:
-    """The median number of frames between the armature's keyed frames (60 with fewer than two)."""
+def key_gap(obj, scene, bones=None) -> float:
+    """The median number of frames between the armature's keyed frames (of ``bones``, default
+    any; 60 with fewer than two)."""
     from .fill import keyed_frames
 
-    frames = keyed_frames(obj, scene)
+    frames = keyed_frames(obj, scene, bones)
     gaps = sorted(b - a for a, b in zip(frames, frames[1:]))
     return float(gaps[len(gaps) // 2]) if gaps else 60.0
 
@@ -81,7 +82,8 @@ def auto_choice(obj, folder: str, renamed: dict[str, str]) -> tuple[models.Choic
     mapping (positions route) and, when there is no model, why."""
     mapping, why = _humanoid(obj, renamed)
     bones = [renamed.get(b.name, b.name) for b in obj.data.bones]
-    found = models.candidates(folder, bones, mapping is not None, key_gap(obj, bpy.context.scene))
+    body = None if mapping is None else [*mapping.joints.values(), *mapping.spine]
+    found = models.candidates(folder, bones, mapping is not None, key_gap(obj, bpy.context.scene, body))
     if not found:
         if not os.path.isdir(folder):
             return None, None, f"no models folder at {folder or '(empty)'} (add-on preferences)"

@@ -90,17 +90,21 @@ def action_fcurves(obj) -> list:
     return list(bag.fcurves) if bag is not None else []
 
 
-def keyed_frames(obj, scene) -> list[int]:
-    """Frames (scene frame numbers) that carry a key on any F-curve of the object, in the scene range."""
-    frames = {round(kp.co.x) for fc in action_fcurves(obj) for kp in fc.keyframe_points}
+def keyed_frames(obj, scene, bones=None) -> list[int]:
+    """Frames (scene frame numbers) that carry a key on any F-curve of the object (of ``bones``,
+    default any), in the scene range."""
+    paths = None if bones is None else tuple(f'pose.bones["{bpy.utils.escape_identifier(b)}"]' for b in bones)
+    frames = {round(kp.co.x) for fc in action_fcurves(obj) if paths is None or fc.data_path.startswith(paths)
+              for kp in fc.keyframe_points}
     return sorted(f for f in frames if scene.frame_start <= f <= scene.frame_end)
 
 
-def check_request(obj, scene) -> list[int]:
-    """The user's keyed frames, or FillError saying why this armature cannot be filled."""
+def check_request(obj, scene, bones=None) -> list[int]:
+    """The user's keyed frames (of ``bones``, default any), or FillError saying why this armature
+    cannot be filled."""
     if obj is None or obj.type != 'ARMATURE':
         raise FillError("the active object is not an armature")
-    frames = keyed_frames(obj, scene)
+    frames = keyed_frames(obj, scene, bones)
     if len(frames) < 2:
         raise FillError(f"'{obj.name}' needs keys on at least two frames in the scene range "
                         f"({scene.frame_start}-{scene.frame_end}); it has {len(frames)}")
@@ -318,20 +322,24 @@ def _direct_poses(context, obj, req: Request, frames: list[int], renamed: dict, 
     return poses
 
 
-def generate(context, obj, req: Request, frames: list[int], step) -> tuple[list[dict], list[str] | None, set[str]]:
-    """Each variant's poses, the bones to key (None: all) and channels to key as animated."""
+def generate(context, obj, req: Request, frames: list[int], step) -> tuple:
+    """(each variant's poses, the bones to key (None: all), channels to key as animated, the keyed
+    frames): through joint positions the keyed frames are the keyed bones' (a finger's own key
+    between the body's is not a key of the body)."""
     route = choose.route(obj, req)
     req.checkpoint = route.checkpoint
     with tempfile.TemporaryDirectory(prefix="keydance-") as tmp:
         if route.mapping is None:
-            return _direct_poses(context, obj, req, frames, route.renamed, tmp, step), None, set()
+            return _direct_poses(context, obj, req, frames, route.renamed, tmp, step), None, set(), frames
+        bones = retarget.Solver(obj, route.mapping).keyed_bones
+        frames = check_request(obj, context.scene, bones)
+
         def run(keys, key_frames, out):
             run_keydance(req, keys, key_frames, out)
         poses = retarget.generate(context, obj, route.mapping, tmp, frames, run, y_up_matrix(), req.variants, step,
                                   route.skeleton)
-    solver_bones = retarget.Solver(obj, route.mapping).keyed_bones
     hips = obj.pose.bones[route.mapping.joints["Hips"]]
-    return poses, solver_bones, {_bone_path(hips, "location")}
+    return poses, bones, {_bone_path(hips, "location")}, frames
 
 
 def fill(context, obj, req: Request, progress=None) -> list[str]:
@@ -345,7 +353,7 @@ def fill(context, obj, req: Request, progress=None) -> list[str]:
     saved = (scene.frame_current, scene.frame_start, scene.frame_end, context.view_layer.objects.active,
              [o for o in context.view_layer.objects if o.select_get()])
     try:
-        all_poses, bones, located = generate(context, obj, req, frames, step)
+        all_poses, bones, located, frames = generate(context, obj, req, frames, step)
         # From here on the action changes (the operator's undo step restores it).
         original = obj.animation_data.action
         written = []

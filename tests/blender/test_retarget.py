@@ -110,6 +110,8 @@ def test_production_rig_filled_without_a_bone_map(addon, tmp_path, style, model)
     keyed_after = {k: [p for p in v if round(p[0]) in KEYS] for k, v in _snapshot(obj).items()}
     assert all(keyed_after[k] == v for k, v in keyed_before.items() if v)  # the keys themselves
     assert _snapshot(obj, added) == extras  # fingers and twist bones: their own keys, untouched
+    hips = _snapshot(obj, [mapping.joints["Hips"]])
+    assert all({round(p[0]) for p in v} == set(frames) for v in hips.values())  # frame 31 too (a finger key)
     inner = [i for i, f in enumerate(frames) if f not in KEYS]
     moved = np.linalg.norm(after - before, axis=-1)[inner].mean()
     assert moved > 3.0, moved  # not Blender's interpolation
@@ -202,6 +204,8 @@ def test_the_best_shipped_model_by_default(addon, tmp_path):
 
     obj, added = rigs.production_rig(str(CLIP), KEYS, "mixamo")
     choice, mapping, _ = auto_choice(obj, folder, {})
+    body = [*mapping.joints.values(), *mapping.spine]
+    assert key_gap(obj, bpy.context.scene) == 30 and key_gap(obj, bpy.context.scene, body) == gap  # a finger key at 31
     found = models.candidates(folder, [b.name for b in obj.data.bones], True, gap)
     assert {c.route for c in found} == {"positions"} and len(found) == 2  # both shipped models
     assert choice == found[0] and choice.score == min(c.score for c in found) and mapping is not None
