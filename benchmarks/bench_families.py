@@ -1,13 +1,15 @@
 """The model families side by side: the paper's recurrent network ("keydance") and the whole-window
 Transformer ("transformer"), each trained from scratch for the same wall-clock time on the same
 prepared data, each with its own shipped recipe's first stage and its fastest process layout on
-this machine (the paper's network as 2 DDP processes of one thread, as configs/melody/train.sh
-runs it; the Transformer as one process of 2 threads). Prints validation LRP at N = 10 / 50 / 150
+the cores given (``--cores K``, all of them by default: the paper's network as K DDP processes of
+one thread, as configs/melody/train.sh runs it on 2 cores; the Transformer as one process of K
+threads). Prints validation LRP at N = 10 / 50 / 150
 against elapsed seconds for both (the training loop's own validation: the same validation
 windows for both), and draws it.
 
     .venv/bin/python benchmarks/bench_families.py --data cache/melody [--minutes 10]
-        [--out runs/families] [--plot runs/families/families.png] [--families keydance transformer]
+        [--cores K] [--out runs/families] [--plot runs/families/families.png]
+        [--families keydance transformer]
 
 The runs are kept in --out (their metrics.jsonl and checkpoints); a family whose run there is
 already complete is read, not trained again.
@@ -25,17 +27,19 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 LENGTHS = ("10", "50", "150")
 
-#: family -> (the recipe's config, extra train flags, validation every so many steps, processes)
+#: family -> (the recipe's config, extra train flags, validation every so many steps, whether it
+#: runs as one DDP process per core)
 RECIPES = {
-    "keydance": (REPO / "configs" / "melody" / "1-curriculum.json", ["--ablation", "no_key_loss"], 48, 2),
-    "transformer": (REPO / "configs" / "transformer" / "melody.json", ["--method", "transformer"], 200, 1),
+    "keydance": (REPO / "configs" / "melody" / "1-curriculum.json", ["--ablation", "no_key_loss"], 48, True),
+    "transformer": (REPO / "configs" / "transformer" / "melody.json", ["--method", "transformer"], 200, False),
 }
 
 
-def train(family: str, data: str, run: Path, minutes: float) -> None:
-    """Train ``family`` from scratch into ``run`` for ``minutes`` of wall clock (its validation
-    made more frequent so that the curve has points)."""
-    config, flags, every, procs = RECIPES[family]
+def train(family: str, data: str, run: Path, minutes: float, cores: int) -> None:
+    """Train ``family`` from scratch into ``run`` for ``minutes`` of wall clock on ``cores`` cores
+    (its validation made more frequent so that the curve has points)."""
+    config, flags, every, ddp = RECIPES[family]
+    procs = cores if ddp else 1
     cfg = json.loads(config.read_text())
     cfg.setdefault("train", {})["val_every"] = every
     cfg["train"]["val_lengths"] = [int(n) for n in LENGTHS]
@@ -43,7 +47,7 @@ def train(family: str, data: str, run: Path, minutes: float) -> None:
     cfg_file = run.parent / f"{family}.json"
     cfg_file.write_text(json.dumps(cfg))
     keydance = [sys.executable, "-m", "keydance"]
-    threads = os.cpu_count() // procs if os.cpu_count() else 1
+    threads = max(cores // procs, 1)
     if procs > 1:
         keydance = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(procs),
                     "-m", "keydance"]
@@ -94,6 +98,7 @@ def main() -> int:
     ap.add_argument("--out", default=str(REPO / "runs" / "families"))
     ap.add_argument("--plot", help="PNG (default OUT/families.png)")
     ap.add_argument("--families", nargs="+", choices=tuple(RECIPES), default=list(RECIPES))
+    ap.add_argument("--cores", type=int, default=os.cpu_count() or 1, help="cores each family trains on")
     args = ap.parse_args()
     out = Path(args.out)
     curves = {}
@@ -103,9 +108,10 @@ def main() -> int:
             if run.exists() and any(run.iterdir()):
                 print(f"{run} holds an unfinished run: remove it first", file=sys.stderr)
                 return 2
-            train(family, args.data, run, args.minutes)
+            train(family, args.data, run, args.minutes, args.cores)
         curves[family] = curve(run)
-    print(f"\nvalidation LRP (cm) against elapsed training time, {args.minutes:g} min per family, {os.cpu_count()} cores")
+    print(f"\nvalidation LRP (cm) against elapsed training time, {args.minutes:g} min per family on {args.cores} "
+          f"core(s) of {os.cpu_count()}")
     print("| family | elapsed s | step | N = 10 | N = 50 | N = 150 |")
     print("| --- | --- | --- | --- | --- | --- |")
     for family, pts in curves.items():

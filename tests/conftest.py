@@ -56,6 +56,16 @@ def tiny_cyprus(tmp_path_factory):
     return ck
 
 
+def prepared_cache(tmp_path_factory, clips) -> Path:
+    """``keydance prepare`` of these melody clips into a fresh folder (skips without the data)."""
+    if not MELODY.is_dir():
+        pytest.skip("melody data not found")
+    out = tmp_path_factory.mktemp("cache") / "melody"
+    r = run_cli("prepare", *[MELODY / c for c in clips], "-o", out, "--quiet")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
 def _keydance_command() -> list[str]:
     script = Path(sys.executable).parent / "keydance"
     return [str(script)] if script.is_file() else [sys.executable, "-m", "keydance"]

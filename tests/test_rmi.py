@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import MELODY, REPO, needs_data, run_cli
+from conftest import MELODY, prepared_cache, REPO, needs_data, run_cli
 
 from keydance.baselines.rmi import RMIConfig, RMIModelConfig, RMINet, build_rmi_config, rmi_losses
 from keydance.checkpoint import load_checkpoint
@@ -104,12 +104,7 @@ def test_where_a_config_came_from_is_kept_for_errors_not_saved(tmp_path):
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    if not MELODY.is_dir():
-        pytest.skip("melody data not found")
-    out = tmp_path_factory.mktemp("cache") / "melody"
-    r = run_cli("prepare", *[MELODY / c for c in CLIPS], "-o", out, "--quiet")
-    assert r.returncode == 0, r.stderr
-    return out
+    return prepared_cache(tmp_path_factory, CLIPS)
 
 
 @needs_data

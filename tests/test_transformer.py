@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import MELODY, needs_data, run_cli
+from conftest import MELODY, prepared_cache, needs_data, run_cli
 
 from keydance.checkpoint import load_checkpoint, save_checkpoint
 from keydance.errors import KeydanceError
@@ -113,12 +113,7 @@ def test_config_checks(tmp_path):
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    if not MELODY.is_dir():
-        pytest.skip("melody data not found")
-    out = tmp_path_factory.mktemp("cache") / "melody"
-    r = run_cli("prepare", *[MELODY / c for c in CLIPS], "-o", out, "--quiet")
-    assert r.returncode == 0, r.stderr
-    return out
+    return prepared_cache(tmp_path_factory, CLIPS)
 
 
 def _train(cache, run, steps, resume=False, cfg_path=None):

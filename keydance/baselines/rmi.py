@@ -24,12 +24,11 @@ from torch import nn
 
 from keydance.errors import KeydanceError
 from keydance.synthesis.inference import model_predict_fn
-from keydance.model.config import NOT_A_SETTING, TrainConfig, apply_overrides, read_overrides, settings_dict
-from keydance.model.config import without_retired
+from keydance.model.config import NOT_A_SETTING, TrainConfig
 from keydance.model.config import preset as _main_preset
 from keydance.model.layers import POSE_STATS, CanonicalNet, mlp, scheduled_sampling
 from keydance.model.layout import rmi_out
-from keydance.model.registry import ModelFamily, build_from_checkpoint
+from keydance.model.registry import FamilyConfig, ModelFamily, build_from_checkpoint, with_overrides
 from keydance.skeleton import Skeleton
 
 KIND = "rmi"
@@ -66,7 +65,7 @@ class RMIOptimConfig:
 
 
 @dataclass
-class RMIConfig:
+class RMIConfig(FamilyConfig):
     kind: str = KIND
     preset: str = "paper"
     model: RMIModelConfig = field(default_factory=RMIModelConfig)
@@ -75,17 +74,6 @@ class RMIConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     #: the config file the overrides came from (as ``RunConfig.source``)
     source: str | None = field(default=None, compare=False, repr=False, metadata=NOT_A_SETTING)
-
-    def to_dict(self) -> dict:
-        return settings_dict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> RMIConfig:
-        if d.get("kind", KIND) != KIND:
-            raise KeydanceError(f"not an RMI config (kind {d.get('kind')!r})")
-        cfg = cls()
-        apply_overrides(cfg, without_retired(d))
-        return cfg
 
 
 PRESET_NOTES = {
@@ -108,16 +96,7 @@ def rmi_preset(name: str) -> RMIConfig:
 def build_rmi_config(preset_name: str = "cpu", config_file: str | None = None,
                      seed: int | None = None) -> RMIConfig:
     """A preset with a TOML / JSON file of overrides applied (unknown keys rejected)."""
-    cfg = rmi_preset(preset_name)
-    if config_file:
-        data = read_overrides(config_file)
-        if data.get("kind", KIND) != KIND:
-            raise KeydanceError("config kind must be 'rmi'", config_file)
-        apply_overrides(cfg, data, config_file)
-        cfg.source = str(config_file)
-    if seed is not None:
-        cfg.train.seed = seed
-    return cfg
+    return with_overrides(rmi_preset(preset_name), KIND, config_file, seed)
 
 
 # ----- the network -----

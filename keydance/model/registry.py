@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from keydance.errors import KeydanceError
+from keydance.model.config import apply_overrides, read_overrides, settings_dict, without_retired
 from keydance.skeleton import Skeleton
 
 if TYPE_CHECKING:
@@ -42,6 +43,44 @@ class ModelFamily:
 #: kind -> the module whose ``FAMILY`` is that kind's ModelFamily (imported by ``family_of``).
 FAMILY_MODULES = {DEFAULT_KIND: "keydance.model.family", "rmi": "keydance.baselines.rmi",
                   "transformer": "keydance.model.transformer"}
+
+
+class FamilyConfig:
+    """``to_dict`` and ``from_dict`` of a model family's config dataclass, whose ``kind`` field
+    (its default) names the family."""
+
+    kind: str
+
+    def to_dict(self) -> dict:
+        return settings_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        return config_of_kind(cls, d, cls.kind)
+
+
+def config_of_kind(cls, d: dict, kind: str):
+    """A model family's saved config (a checkpoint's ``config``, ``to_dict``'s) as ``cls``, less
+    any retired setting; refused unless its ``kind`` is ``kind``."""
+    if d.get("kind", kind) != kind:
+        raise KeydanceError(f"not a config of the {kind!r} model family (kind {d.get('kind')!r})")
+    cfg = cls()
+    apply_overrides(cfg, without_retired(d))
+    return cfg
+
+
+def with_overrides(cfg, kind: str, config_file: str | None = None, seed: int | None = None):
+    """A family's preset ``cfg`` with a TOML / JSON file of overrides applied (unknown keys and
+    another family's ``kind`` refused; the file kept as ``cfg.source``) and the seed set."""
+    if config_file:
+        data = read_overrides(config_file)
+        if data.get("kind", kind) != kind:
+            raise KeydanceError(f"config kind must be {kind!r}", config_file)
+        apply_overrides(cfg, data, config_file)
+        cfg.source = str(config_file)
+    if seed is not None:
+        cfg.train.seed = seed
+    return cfg
 
 
 def kind_of(config: dict) -> str:

@@ -33,10 +33,9 @@ from torch import nn
 
 from keydance.errors import KeydanceError
 from keydance.kinematics import interpolate_pose, speed_factors
-from keydance.model.config import NOT_A_SETTING, LossConfig, TrainConfig, apply_overrides, read_overrides
-from keydance.model.config import settings_dict, without_retired
+from keydance.model.config import NOT_A_SETTING, LossConfig, TrainConfig
 from keydance.model.layers import CONTROL_STATS, POSE_STATS, CanonicalNet, rotate_y
-from keydance.model.registry import ModelFamily
+from keydance.model.registry import FamilyConfig, ModelFamily, with_overrides
 from keydance.skeleton import PART_NAMES, Skeleton
 
 KIND = "transformer"
@@ -67,24 +66,13 @@ class TransformerLossConfig(LossConfig):
 
 
 @dataclass
-class TransformerConfig:
+class TransformerConfig(FamilyConfig):
     kind: str = KIND
     preset: str = "cpu"
     model: TransformerModelConfig = field(default_factory=TransformerModelConfig)
     loss: TransformerLossConfig = field(default_factory=TransformerLossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     source: str | None = field(default=None, compare=False, repr=False, metadata=NOT_A_SETTING)
-
-    def to_dict(self) -> dict:
-        return settings_dict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> TransformerConfig:
-        if d.get("kind", KIND) != KIND:
-            raise KeydanceError(f"not a transformer config (kind {d.get('kind')!r})")
-        cfg = cls()
-        apply_overrides(cfg, without_retired(d))
-        return cfg
 
 
 PRESET_NOTES = {
@@ -114,15 +102,7 @@ def transformer_preset(name: str) -> TransformerConfig:
 def build_transformer_config(preset_name: str = "cpu", config_file: str | None = None,
                              seed: int | None = None) -> TransformerConfig:
     """A preset with a TOML / JSON file of overrides applied (unknown keys rejected)."""
-    cfg = transformer_preset(preset_name)
-    if config_file:
-        data = read_overrides(config_file)
-        if data.get("kind", KIND) != KIND:
-            raise KeydanceError("config kind must be 'transformer'", config_file)
-        apply_overrides(cfg, data, config_file)
-        cfg.source = str(config_file)
-    if seed is not None:
-        cfg.train.seed = seed
+    cfg = with_overrides(transformer_preset(preset_name), KIND, config_file, seed)
     m = cfg.model
     if m.d_model % m.heads:
         raise KeydanceError(f"model.d_model ({m.d_model}) must be a multiple of model.heads ({m.heads})", config_file)
