@@ -81,7 +81,9 @@ def _build(case: str, keys, tmp: str):
 
 
 KIND = {"Andria_Afraid_v1": "cyprus", "mixamo": "humanoid"}  # else a melody rig
-MODELS = {"Andria_Afraid_v1": ("cyprus.pt", "melody.pt"), "mixamo": ("melody.pt", "cyprus.pt")}  # else melody.pt
+#: the shipped models each case is filled with (every one that can drive its armature)
+MELODY_MODELS = ("melody.pt", "melody-paper-network.pt")
+MODELS = {"Andria_Afraid_v1": ("cyprus.pt", *MELODY_MODELS), "mixamo": (*MELODY_MODELS, "cyprus.pt")}  # else MELODY_MODELS
 
 
 def measure(case: str, gap: int, tmp: str, checkpoints) -> dict:
@@ -111,7 +113,9 @@ def measure(case: str, gap: int, tmp: str, checkpoints) -> dict:
 
 def route(model: str, kind: str) -> str:
     """The add-on's route for a chosen checkpoint (``choose.route``)."""
-    skeleton = model.removesuffix(".pt")
+    from keydance_blender.models import SHIPPED
+
+    skeleton = SHIPPED[model]
     return "positions" if kind not in (skeleton, "melody") else "direct"
 
 
@@ -159,7 +163,7 @@ def main(argv=None) -> None:
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for case in args.cases:
-            names = args.models or MODELS.get(case, ("melody.pt",))
+            names = args.models or MODELS.get(case, MELODY_MODELS)
             for gap in args.gaps:
                 results[case, gap] = measure(case, gap, tmp, [REPO / "checkpoints" / n for n in names])
     text = table(results)

@@ -125,10 +125,13 @@ _MEASURED = ("_mean", "_std", "part_weights", "bone_index", "contact_index")
 
 
 def checkpoint_info(path: str | os.PathLike) -> dict:
+    from keydance.model.registry import kind_of
+
     ck = load_checkpoint(path)
     params = sum(v.numel() for k, v in ck["model"].items() if not k.endswith(_MEASURED))
     info = {"file": str(path), **({"version": ck["version"]} if ck.get("version") else {}), "step": ck.get("step"), "epoch": ck.get("epoch"),
-            "preset": ck["config"].get("preset"), "ablation": ck["config"].get("ablation"),
+            "family": kind_of(ck["config"]), "preset": ck["config"].get("preset"),
+            "ablation": ck["config"].get("ablation"),
             "skeleton": ck.get("skeleton", {}).get("name"), "joint_names": _joint_names(ck), "parameters": int(params),
             "feature_version": ck.get("feature_version"), "curriculum": ck.get("curriculum"),
             "best_val": ck.get("best_val"), "wall_time_s": ck.get("wall_time_s"), "machine": ck.get("machine")}

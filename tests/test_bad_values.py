@@ -276,13 +276,15 @@ def test_every_shipped_config_and_checkpoint_config_is_in_range():
     from keydance.checkpoint import load_checkpoint
     from keydance.model import build_config
     from keydance.model.registry import family_of
+    from keydance.model.transformer import build_transformer_config
 
     files = sorted((REPO / "configs").rglob("*.json"))
     assert files
     for f in files:
         doc = json.loads(f.read_text())
-        (build_rmi_config if doc.get("kind") == "rmi" or "rmi" in f.name else build_config)("cpu", str(f))
-    for ck in (MELODY_CK, CYPRUS_CK):
+        kind = doc.get("kind") or ("rmi" if "rmi" in f.name else "keydance")
+        {"rmi": build_rmi_config, "transformer": build_transformer_config, "keydance": build_config}[kind]("cpu", str(f))
+    for ck in (MELODY_CK, MELODY_CK.with_name("melody-paper-network.pt"), CYPRUS_CK):
         if ck.is_file():
             c = load_checkpoint(ck)
             family_of(c["config"]).config_from_dict(c["config"])

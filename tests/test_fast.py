@@ -60,7 +60,7 @@ def test_generate_takes_the_numpy_loop_at_small_batches_with_the_same_result(mon
     from keydance.io import load_motion
     from keydance.model import rollout as fast
 
-    net, _, sk = build_model(load_checkpoint(REPO / "checkpoints" / "melody.pt"))
+    net, _, sk = build_model(load_checkpoint(REPO / "checkpoints" / "melody-paper-network.pt"))
     m = load_motion(MELODY / "DANCE_W_11", skeleton=sk)
     reqs = requests_from_motion(m.select(sk.joints), motion_features(m, sk), [0, 40], 30)
     calls = []

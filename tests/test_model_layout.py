@@ -117,17 +117,19 @@ def test_an_rmi_checkpoint_loads_through_the_registry_alone(tmp_path):
     assert r.stdout.strip() == "RMINet"
 
 
-def test_loading_the_shipped_model_imports_no_training_code():
-    """``import keydance.checkpoint``, then load checkpoints/melody.pt and build its network for
-    inference: no ``keydance.training`` module, and no losses module, is imported."""
+@pytest.mark.parametrize("name, net_class, family", [("melody.pt", "TransformerNet", "keydance.model.transformer"),
+                                                     ("melody-paper-network.pt", "KeydanceNet", "keydance.model.family")])
+def test_loading_a_shipped_model_imports_no_training_code(name, net_class, family):
+    """``import keydance.checkpoint``, then load a shipped checkpoint and build its network for
+    inference: its own family's module, no ``keydance.training`` module and no losses module."""
     code = ("import sys\nimport keydance.checkpoint\n"
             "ck = keydance.checkpoint.load_checkpoint(sys.argv[1])\n"
             "net, cfg, skeleton = keydance.checkpoint.build_model(ck)\n"
-            "assert type(net).__name__ == 'KeydanceNet' and not net.training\n"
+            f"assert type(net).__name__ == {net_class!r} and not net.training\n"
             "print('\\n'.join(sorted(m for m in sys.modules if m.startswith('keydance'))))")
-    r = subprocess.run([sys.executable, "-c", code, str(REPO / "checkpoints" / "melody.pt")], capture_output=True,
+    r = subprocess.run([sys.executable, "-c", code, str(REPO / "checkpoints" / name)], capture_output=True,
                        text=True, cwd=REPO, timeout=120, check=False)
     assert r.returncode == 0, r.stderr[-2000:]
     loaded = r.stdout.split()
-    assert "keydance.model.family" in loaded and "keydance.checkpoint" in loaded
+    assert family in loaded and "keydance.checkpoint" in loaded
     assert [m for m in loaded if m.startswith("keydance.training") or "losses" in m.rsplit(".", 1)[-1]] == []

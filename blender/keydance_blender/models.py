@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from .markers import CYPRUS_JOINTS, MELODY_JOINTS, SKELETONS
 
 #: shipped file -> its skeleton (``markers.SKELETONS``)
-SHIPPED = {"melody.pt": "melody", "cyprus.pt": "cyprus"}
+SHIPPED = {"melody.pt": "melody", "melody-paper-network.pt": "melody", "cyprus.pt": "cyprus"}
 
 
 SCORES_FILE = os.path.join(os.path.dirname(__file__), "scores.toml")

@@ -2,7 +2,7 @@
 # The melody Transformer's recipe: the transformer family's cpu preset (every length 5..160 from
 # the start, AdamW, cosine schedule) for 10,000 steps of 32 transitions, an eighth of them asking
 # for their velocity factors times 0.5 to 1.8; one process on both cores of a 2-core machine,
-# about 75 minutes there (THREADS=1 keeps it to one core where other work shares the machine).
+# about 55 minutes there (THREADS=1 keeps it to one core where other work shares the machine).
 # Run again after an interruption: it resumes.
 # Usage: configs/transformer/train.sh CACHE RUN   (CACHE from `keydance prepare ../shared/data/melody`)
 set -euo pipefail

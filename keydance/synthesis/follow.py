@@ -23,7 +23,7 @@ from keydance.skeleton import Skeleton
 
 #: Defaults, chosen by the measurements in docs/follow.md.
 ITERATIONS = 60
-SMOOTH = 0.25  # the only weight with AVF 1.00 at N = 10, 50 and 150 on melody.pt's validation clips (docs/follow.md)
+SMOOTH = 0.25  # the only weight with AVF 1.00 at N = 10, 50 and 150 on the paper network's validation clips (docs/follow.md)
 BONES = 1.0
 FEET = 4.0
 STAY = 0.01

@@ -199,7 +199,8 @@ def test_the_best_shipped_model_by_default(addon, tmp_path):
     gap = key_gap(obj, bpy.context.scene)
     assert gap == 100  # keys 60 and 100 apart: the median
     found = models.candidates(folder, [b.name for b in obj.data.bones], True, gap)
-    assert {(Path(c.checkpoint).name, c.route) for c in found} == {("cyprus.pt", "direct"), ("melody.pt", "positions")}
+    assert {(Path(c.checkpoint).name, c.route) for c in found} == {
+        ("cyprus.pt", "direct"), ("melody.pt", "positions"), ("melody-paper-network.pt", "positions")}
     assert auto_choice(obj, folder, {})[0] == found[0] and found[0].score == min(c.score for c in found)
 
     obj, added = rigs.production_rig(str(CLIP), KEYS, "mixamo")
@@ -207,7 +208,7 @@ def test_the_best_shipped_model_by_default(addon, tmp_path):
     body = [*mapping.joints.values(), *mapping.spine]
     assert key_gap(obj, bpy.context.scene) == 30 and key_gap(obj, bpy.context.scene, body) == gap  # a finger key at 31
     found = models.candidates(folder, [b.name for b in obj.data.bones], True, gap)
-    assert {c.route for c in found} == {"positions"} and len(found) == 2  # both shipped models
+    assert {c.route for c in found} == {"positions"} and len(found) == 3  # every shipped model
     assert choice == found[0] and choice.score == min(c.score for c in found) and mapping is not None
     lines = [text for _, text in panel.rig_report(obj, s, prefs)]
     assert lines[0].startswith(f"Model: {Path(choice.checkpoint).name}, through joint positions")
@@ -221,7 +222,10 @@ def test_the_best_shipped_model_by_default(addon, tmp_path):
                     str(bvh)], check=True, capture_output=True)
     obj = rigs.import_clip(str(bvh), KEYS)
     choice = auto_choice(obj, folder, {})[0]
-    assert (Path(choice.checkpoint).name, choice.route) == ("melody.pt", "direct")
+    found = models.candidates(folder, [b.name for b in obj.data.bones], True, key_gap(obj, bpy.context.scene))
+    assert {(Path(c.checkpoint).name, c.route) for c in found} == {("melody.pt", "direct"),
+                                                                   ("melody-paper-network.pt", "direct")}
+    assert choice == found[0] and choice.score == min(c.score for c in found)
     said = any("No shipped model beats Blender" in t for _, t in panel.rig_report(obj, s, prefs))
     assert said == (not choice.beats_blender)
     (tmp_path / "empty").mkdir()
