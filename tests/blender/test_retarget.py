@@ -119,7 +119,10 @@ def test_production_rig_filled_without_a_bone_map(addon, tmp_path, style, model)
     err = {j: np.linalg.norm(after[inner, named.index(mapping.joints[j])] @ m.T - ref[j][inner], axis=-1).mean()
            for j in ref}
     mean = float(np.mean(list(err.values())))
-    assert mean < 3.0, err
+    # The rig's bones keep their lengths; the melody markers' lengths vary by 1 to 5 cm within a
+    # clip (checkpoints/README.md), and the aimed chains cannot follow that, so the melody points
+    # are matched less closely than the Cyprus joints (docs/blender.md).
+    assert mean < (3.0 if models.SHIPPED[checkpoint.name] == "cyprus" else 6.0), err
     print(f"{style}, {checkpoint.name}: moved {moved:.2f} cm from Blender's; mapped joints vs CLI {mean:.2f} cm mean "
           f"(worst {max(err, key=err.get)} {max(err.values()):.2f})")
 
