@@ -53,20 +53,12 @@ def _fill_module():
 
 
 def _import_clip(keys=KEYS, clip=CLIP):
-    """A BVH (Andria_Afraid_v1) through Blender's importer, every F-curve cut down to keys on ``keys``."""
-    for o in list(bpy.data.objects):
-        bpy.data.objects.remove(o)
-    for a in list(bpy.data.actions):
-        bpy.data.actions.remove(a)
-    bpy.ops.import_anim.bvh(filepath=str(clip))
-    obj = bpy.context.view_layer.objects.active
-    scene = bpy.context.scene
-    scene.frame_start, scene.frame_end = 1, 250
-    for fc in _fill_module().action_fcurves(obj):
-        values = [fc.evaluate(f) for f in keys]
-        fc.keyframe_points.clear()
-        for f, v in zip(keys, values):
-            fc.keyframe_points.insert(f, v)
+    """A BVH (Andria_Afraid_v1) through Blender's importer, every F-curve cut down to keys on
+    ``keys`` (``rigs.import_clip``), in a scene of frames 1 to 250."""
+    from . import rigs
+
+    obj = rigs.import_clip(str(clip), keys)
+    bpy.context.scene.frame_end = 250
     return obj
 
 
