@@ -103,12 +103,16 @@ def build_transformer_config(preset_name: str = "cpu", config_file: str | None =
                              seed: int | None = None) -> TransformerConfig:
     """A preset with a TOML / JSON file of overrides applied (unknown keys rejected)."""
     cfg = with_overrides(transformer_preset(preset_name), KIND, config_file, seed)
-    m = cfg.model
-    if m.d_model % m.heads:
-        raise KeydanceError(f"model.d_model ({m.d_model}) must be a multiple of model.heads ({m.heads})", config_file)
-    if m.max_distance <= max(m.buckets // 4, 1):
-        raise KeydanceError(f"model.max_distance ({m.max_distance}) must be above model.buckets / 4", config_file)
+    check_model_config(cfg.model, config_file)
     return cfg
+
+
+def check_model_config(m: TransformerModelConfig, source=None) -> None:
+    """Refuse sizes the network cannot be built with (``source``: the config file, for the error)."""
+    if m.d_model % m.heads:
+        raise KeydanceError(f"model.d_model ({m.d_model}) must be a multiple of model.heads ({m.heads})", source)
+    if m.max_distance <= max(m.buckets // 4, 1):
+        raise KeydanceError(f"model.max_distance ({m.max_distance}) must be above model.buckets / 4", source)
 
 
 # ----- the network -----
@@ -152,8 +156,7 @@ class TransformerNet(CanonicalNet):
 
     def __init__(self, cfg: TransformerModelConfig, skeleton: Skeleton):
         super().__init__(skeleton)
-        if cfg.d_model % cfg.heads:
-            raise KeydanceError(f"model.d_model ({cfg.d_model}) must be a multiple of model.heads ({cfg.heads})")
+        check_model_config(cfg)
         self.cfg = cfg
         J, d = self.J, cfg.d_model
         self.register_buffer("part_weights", torch.tensor(skeleton.part_weights(), dtype=torch.float32))
