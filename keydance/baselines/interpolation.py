@@ -103,3 +103,22 @@ def predict(motion: Motion, requests: Sequence[tuple[int, int]]) -> np.ndarray:
     if len(lengths) != 1:
         raise KeydanceError(f"one call predicts transitions of one length, got lengths {lengths.tolist()}")
     return interpolate_batch(motion, req[:, 0], int(lengths[0]))
+
+
+def predict_at(level: str):
+    """``predict`` given the root path of a control level (``keydance.synthesis.levels``): the
+    clip's own at ``recorded`` and ``speeds``; at ``sketch`` and ``keys`` the straight line between
+    the keys' roots, the pose carried rigidly onto it frame by frame (interpolation reads no
+    velocity factors, so the levels differ only in the path)."""
+    from keydance.synthesis.levels import LEVELS, check_level, straight_line
+
+    if LEVELS[check_level(level)][0] == "exact":
+        return predict
+
+    def on_line(motion: Motion, requests: Sequence[tuple[int, int]]) -> np.ndarray:
+        pos = predict(motion, requests)
+        r = motion.skeleton.root_index
+        line = np.stack([straight_line(p[0, r], p[-1, r], len(p) - 1) for p in pos])  # (B, N+1, 3)
+        return pos + (line - pos[:, :, r])[:, :, None]
+
+    return on_line

@@ -38,6 +38,9 @@ class ModelFamily:
     losses: Callable[[dict, dict, torch.nn.Module, Any], dict]  # (pred, batch, net, config)
     beta: Callable[[Any, Any, int], float]  # (config, curriculum, epoch) -> scheduled-sampling probability
     label: str = "train"  # the progress bar's
+    # (init checkpoint, run config) -> the run's start weights, where a fine-tune's network grows
+    # inputs or outputs (None: the checkpoint's network config must be the run's)
+    adapt_init: Callable[[dict, Any], dict] | None = None
 
 
 #: kind -> the module whose ``FAMILY`` is that kind's ModelFamily (imported by ``family_of``).

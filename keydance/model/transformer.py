@@ -37,12 +37,19 @@ from keydance.model.config import NOT_A_SETTING, LossConfig, TrainConfig
 from keydance.model.layers import CONTROL_STATS, POSE_STATS, CanonicalNet, rotate_y
 from keydance.model.registry import FamilyConfig, ModelFamily, with_overrides
 from keydance.skeleton import PART_NAMES, Skeleton
+from keydance.synthesis.levels import FACTOR_MODES, PATH_MODES
 
 KIND = "transformer"
 #: The given root path is read at these frame offsets around every frame.
 ROOT_OFFSETS = (-16, -8, -4, -2, -1, 1, 2, 4, 8, 16)
 #: The unit of the facing offset the head outputs, rad.
 FACING_UNIT = 0.5
+# The forms of the controls (``keydance.synthesis.levels``; index = the flag a token reads): a root
+# path none (the model predicts the root, as an offset from the straight line between the keys'
+# roots), rough (its horizontal path followed, the height the model's) or exact (followed in all
+# three axes); velocity factors none, one speed per part for the transition, or a curve.
+#: The unit of the predicted root offset (x, y, z), cm.
+ROOT_UNIT = (20.0, 5.0, 20.0)
 #: Smooths the joint-speed norm at zero, so the velocity-factor loss has gradients there.
 SPEED_EPS = 1e-8
 
@@ -58,11 +65,27 @@ class TransformerModelConfig:
     dropout: float = 0.1
     buckets: int = 32  # relative-position buckets (half each way)
     max_distance: int = 128  # frame distances from here on share the last bucket
+    # Every control optional (``CONTROL_LEVELS``): each frame's token says which root path and
+    # which velocity factors it was given, and the head also predicts the root where none is.
+    controls: bool = False
 
 
 @dataclass
 class TransformerLossConfig(LossConfig):
     w_pos: float = 1.0  # L1 of the global positions (in length_unit_cm) of the recorded windows
+
+
+@dataclass
+class ControlDropConfig:
+    """How often training hands a window each form of each control (conditioning dropout, as
+    classifier-free guidance trains one diffusion model for every condition): the shares are
+    drawn per window, the path's and the factors' independently. Control-augmented windows
+    (``train.vfac_aug``) always get the recorded path and a form of their scaled factors."""
+    path_none: float = 0.45  # no path: the root is predicted from the keys
+    path_rough: float = 0.2  # a rough path (a straight line, or the recorded one smoothed)
+    vfac_none: float = 0.35  # no velocity factors
+    vfac_segment: float = 0.35  # one speed per part for the whole transition (its mean)
+    rough_smooth: float = 0.5  # share of rough paths that are the recorded path smoothed, not a line
 
 
 @dataclass
@@ -72,6 +95,7 @@ class TransformerConfig(FamilyConfig):
     model: TransformerModelConfig = field(default_factory=TransformerModelConfig)
     loss: TransformerLossConfig = field(default_factory=TransformerLossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    control_drop: ControlDropConfig = field(default_factory=ControlDropConfig)
     source: str | None = field(default=None, compare=False, repr=False, metadata=NOT_A_SETTING)
 
 
@@ -163,17 +187,21 @@ class TransformerNet(CanonicalNet):
         self.register_buffer("bone_index", torch.tensor(skeleton.bones, dtype=torch.long))
         self.register_buffer("contact_index", torch.tensor(skeleton.contact_indices, dtype=torch.long))
         self.register_stats()
+        self.skeleton_contacts = tuple(skeleton.contacts)
+        self.drop = ControlDropConfig()  # the training draw's shares (the family sets the run's)
         pose, contacts, parts = (J - 1) * 3, len(skeleton.contacts), len(PART_NAMES)
-        self.frame_in = nn.Linear(pose + 2 + 3 + 3 * len(ROOT_OFFSETS) + parts + 5, d)
+        flags = len(PATH_MODES) + len(FACTOR_MODES) if cfg.controls else 0
+        self.frame_in = nn.Linear(pose + 2 + 3 + 3 * len(ROOT_OFFSETS) + parts + 5 + flags, d)
         self.key_in = nn.Linear(pose + contacts + J * 3 + 2, d)
         self.mask = nn.Parameter(torch.zeros(d))
         self.distance_bias = nn.Embedding(cfg.buckets, cfg.heads)
         self.blocks = nn.ModuleList(Block(d, cfg.heads, cfg.ff, cfg.dropout) for _ in range(cfg.layers))
         self.norm = nn.LayerNorm(d)
-        self.head = nn.Linear(d, pose + 1 + contacts)
+        self.head = nn.Linear(d, pose + 1 + contacts + (3 if cfg.controls else 0))
         nn.init.zeros_(self.head.weight)  # untrained, the network is the interpolation
         nn.init.zeros_(self.head.bias)
         self.register_buffer("offsets", torch.tensor(ROOT_OFFSETS), persistent=False)
+        self.register_buffer("root_unit", torch.tensor(ROOT_UNIT), persistent=False)
 
     def velocity_factors(self, vel: torch.Tensor) -> torch.Tensor:
         return speed_factors(vel, self.part_weights, SPEED_EPS)
@@ -183,19 +211,25 @@ class TransformerNet(CanonicalNet):
 
     def _frame_tokens(self, batch: dict, interp: torch.Tensor, interp_facing: torch.Tensor) -> torch.Tensor:
         """(B, N+1, frame_in width): what every frame's token reads of the prior and the controls."""
-        root = batch["root"]
+        root = batch.get("ctrl_root", batch["root"])
         B, L = root.shape[:2]
         N = L - 1
         i = torch.arange(L, device=root.device)
         near = root[:, (i[:, None] + self.offsets[None]).clamp(0, N)] - root[:, :, None]  # (B, L, K, 3)
         near = rotate_y(near, -interp_facing) / (self.droot_std * self.offsets.abs()[:, None])
-        vfac = (batch["vfac"][:, i.clamp(min=1)] - self.vfac_mean) / self.vfac_std
+        vfac = (batch.get("ctrl_vfac", batch["vfac"])[:, i.clamp(min=1)] - self.vfac_mean) / self.vfac_std
         t = i.float()
         time = torch.stack([t / N, 1 - t / N, torch.log1p(t) / math.log(401), torch.log1p(N - t) / math.log(401),
                             torch.full_like(t, N / 400)], -1)
-        return torch.cat([self._norm_pose(interp), torch.cos(interp_facing)[..., None],
-                          torch.sin(interp_facing)[..., None], root / self.root_std, near.flatten(-2), vfac,
-                          time[None].expand(B, L, 5)], -1)
+        parts = [self._norm_pose(interp), torch.cos(interp_facing)[..., None], torch.sin(interp_facing)[..., None]]
+        if self.cfg.controls:
+            path, factors = batch["path_mode"], batch["vfac_mode"]
+            vfac = vfac * (factors > 0).to(vfac.dtype)[:, None, None]  # no factors: the mean, flagged
+            flags = torch.cat([F.one_hot(path, len(PATH_MODES)), F.one_hot(factors, len(FACTOR_MODES))], -1)
+            time = torch.cat([time[None].expand(B, L, 5), flags.to(root.dtype)[:, None].expand(B, L, -1)], -1)
+        else:
+            time = time[None].expand(B, L, 5)
+        return torch.cat(parts + [root / self.root_std, near.flatten(-2), vfac, time], -1)
 
     def _key_tokens(self, batch: dict) -> torch.Tensor:
         """(B, 2, key_in width): keyframes k1 and k2: pose, contacts, velocity (k1's only), flags."""
@@ -227,7 +261,9 @@ class TransformerNet(CanonicalNet):
         Returns (B, N, ...) for frames 1..N: local, root (the given one), facing, contacts,
         contact_logits, vel and vfac (from position differences), positions (global, canonical).
         """
-        local, root, facing = batch["local"], batch["root"], batch["facing"]
+        if self.cfg.controls:
+            batch = control_inputs(batch, self.training, generator, self.drop)
+        local, root, facing = batch["local"], batch.get("ctrl_root", batch["root"]), batch["facing"]
         L = root.shape[1]
         N = L - 1
         a = torch.arange(L, device=root.device, dtype=root.dtype) / N
@@ -239,12 +275,97 @@ class TransformerNet(CanonicalNet):
         # The keyframes are the given ones exactly (not merely the interpolation's rounding of them).
         out_local = torch.cat([local[:, :1], out_local[:, 1:N], local[:, N:]], 1)
         out_facing = torch.cat([facing[:, :1], out_facing[:, 1:N], facing[:, N:]], 1)
+        C = len(self.skeleton_contacts)
+        if self.cfg.controls:
+            # Where the path is not given (or only roughly), the root is the path in plus an
+            # offset on the free axes; the keys' roots stay exact.
+            path = batch["path_mode"]
+            free = torch.stack([path == 0, path <= 1, path == 0], -1).to(root.dtype)[:, None]  # (B, 1, 3)
+            off = y[..., P + 1 + C:] * self.root_unit * free
+            root = torch.cat([root[:, :1], root[:, 1:N] + off[:, 1:N], root[:, N:]], 1)
         glob = self.to_global(out_local, root, out_facing)  # (B, L, J, 3)
         vel = torch.diff(glob, dim=1)
-        logits = y[:, 1:, P + 1:]
-        return {"local": out_local[:, 1:], "root": root[:, 1:], "facing": out_facing[:, 1:],
-                "contact_logits": logits, "contacts": torch.sigmoid(logits), "vel": vel,
-                "positions": glob[:, 1:], "vfac": self.velocity_factors(vel)}
+        logits = y[:, 1:, P + 1:P + 1 + C]
+        out = {"local": out_local[:, 1:], "root": root[:, 1:], "facing": out_facing[:, 1:],
+               "contact_logits": logits, "contacts": torch.sigmoid(logits), "vel": vel,
+               "positions": glob[:, 1:], "vfac": self.velocity_factors(vel)}
+        if self.cfg.controls:
+            out["path_mode"], out["vfac_mode"] = batch["path_mode"], batch["vfac_mode"]
+        return out
+
+
+# ----- controls -----
+
+def straight_path(root: torch.Tensor) -> torch.Tensor:
+    """(B, L, 3) -> the frame-uniform straight line between its first and last frames."""
+    a = torch.linspace(0.0, 1.0, root.shape[1], device=root.device, dtype=root.dtype)
+    return root[:, :1] + (root[:, -1:] - root[:, :1]) * a[None, :, None]
+
+
+def smooth_path(root: torch.Tensor, terms: int = 2) -> torch.Tensor:
+    """(B, L, 3) -> the straight line plus the path's first ``terms`` sine modes about it: the
+    recorded path as a person would sketch it (its bends kept, its steps gone), ends exact."""
+    L = root.shape[1]
+    N = L - 1
+    line = straight_path(root)
+    t = torch.arange(L, device=root.device, dtype=root.dtype)
+    k = torch.arange(1, terms + 1, device=root.device, dtype=root.dtype)
+    basis = torch.sin(math.pi * t[:, None] * k[None] / N)  # (L, K), orthogonal on the grid
+    coef = torch.einsum("blc,lk->bkc", root - line, basis) * (2.0 / N)
+    return line + torch.einsum("bkc,lk->blc", coef, basis)
+
+
+def control_inputs(batch: dict, training: bool, generator: torch.Generator | None,
+                   drop: ControlDropConfig) -> dict:
+    """The batch with the controls the network reads: ``path_mode`` and ``vfac_mode`` (B,) long
+    (indices of ``PATH_MODES`` / ``FACTOR_MODES``), ``ctrl_root`` and ``ctrl_vfac``.
+
+    Given modes (a request's, ``keydance.synthesis.inference``), or none in eval mode (the
+    recorded level), mean that ``root`` and ``vfac`` are the controls as given. A training batch
+    (no modes) gets each window's forms drawn by ``drop``'s shares from ``generator``; its
+    ``root`` and ``vfac`` stay the recording's, the losses' targets."""
+    out = dict(batch)
+    root, vfac = batch["root"], batch["vfac"]
+    B = root.shape[0]
+    if "path_mode" in batch or not training:
+        full = torch.full((B,), 2, dtype=torch.long, device=root.device)
+        out["path_mode"] = batch["path_mode"].long() if "path_mode" in batch else full
+        out["vfac_mode"] = batch["vfac_mode"].long() if "vfac_mode" in batch else full
+        return out
+    u = torch.rand(B, 3, generator=generator, device=root.device)
+    path = torch.where(u[:, 0] < drop.path_none, 0, torch.where(u[:, 0] < drop.path_none + drop.path_rough, 1, 2))
+    fac = torch.where(u[:, 1] < drop.vfac_none, 0, torch.where(u[:, 1] < drop.vfac_none + drop.vfac_segment, 1, 2))
+    if "gt_weight" in batch:  # scaled factors on the recorded path: no recorded motion to fall back on
+        aug = batch["gt_weight"] == 0
+        path = torch.where(aug, 2, path)
+        fac = torch.where(aug & (fac == 0), 2, fac)
+    line = straight_path(root)
+    rough = torch.where((u[:, 2] < drop.rough_smooth)[:, None, None], smooth_path(root), line)
+    p = path[:, None, None]
+    out["ctrl_root"] = torch.where(p == 2, root, torch.where(p == 1, rough, line))
+    mean = vfac[:, 1:].mean(1, keepdim=True).expand_as(vfac)
+    f = fac[:, None, None]
+    out["ctrl_vfac"] = torch.where(f == 2, vfac, torch.where(f == 1, mean, torch.zeros_like(vfac)))
+    out["path_mode"], out["vfac_mode"] = path, fac
+    return out
+
+
+def widen_plain_weights(ck: dict, cfg: TransformerConfig) -> dict:
+    """A plain network's weights (``model.controls`` off) as the start of a network with every
+    control optional and otherwise the same config: the new inputs (the control flags) and
+    outputs (the root offset) start at zero, so it starts as the plain network at the recorded
+    level. ``train.init_from`` calls it; any other difference of config is refused there."""
+    old = dict(ck["config"].get("model", {}))
+    new = cfg.to_dict()["model"]
+    if old.get("controls", False) or not new.get("controls") or {**old, "controls": True} != new:
+        return ck["model"]
+    state = dict(ck["model"])
+    flags = len(PATH_MODES) + len(FACTOR_MODES)
+    w = state["frame_in.weight"]
+    state["frame_in.weight"] = torch.cat([w, w.new_zeros(w.shape[0], flags)], 1)
+    state["head.weight"] = torch.cat([state["head.weight"], state["head.weight"].new_zeros(3, w.shape[0])], 0)
+    state["head.bias"] = torch.cat([state["head.bias"], state["head.bias"].new_zeros(3)], 0)
+    return state
 
 
 # ----- training -----
@@ -256,7 +377,13 @@ def transformer_losses(pred: dict, batch: dict, net: TransformerNet, cfg: Transf
     the global positions of recorded windows (control-augmented windows have none)."""
     from keydance.training.losses import compute_losses  # training only: loading imports no training code
 
-    losses = compute_losses(pred, batch, net, cfg.loss, batch["bones"], use_key=not cfg.train.no_key_loss)
+    paper_pred = pred
+    if "path_mode" in pred:
+        # A root the network generated is trained through the position L1 below; the paper's
+        # L_rec would weigh its error by one frame's step spread and swamp every other term.
+        free = (pred["path_mode"] < 2)[:, None, None]
+        paper_pred = {**pred, "root": torch.where(free, batch["root"][:, 1:], pred["root"])}
+    losses = compute_losses(paper_pred, batch, net, cfg.loss, batch["bones"], use_key=not cfg.train.no_key_loss)
     gt = net.to_global(batch["local"][:, 1:], batch["root"][:, 1:], batch["facing"][:, 1:])
     err = (pred["positions"] - gt).abs().sum((-1, -2)).mean(-1) / cfg.loss.length_unit_cm  # (B,)
     if "gt_weight" in batch:
@@ -269,6 +396,12 @@ def transformer_losses(pred: dict, batch: dict, net: TransformerNet, cfg: Transf
     return losses
 
 
+def _build(cfg: TransformerConfig, skeleton: Skeleton) -> TransformerNet:
+    net = TransformerNet(cfg.model, skeleton)
+    net.drop = cfg.control_drop
+    return net
+
+
 def _optimizer(params, cfg: TransformerConfig):
     return torch.optim.AdamW(params, lr=cfg.train.lr, betas=(0.9, 0.98), weight_decay=0.01)
 
@@ -276,9 +409,10 @@ def _optimizer(params, cfg: TransformerConfig):
 FAMILY = ModelFamily(
     kind=KIND,
     config_from_dict=TransformerConfig.from_dict,
-    build_net=lambda cfg, skel: TransformerNet(cfg.model, skel),
+    build_net=lambda cfg, skel: _build(cfg, skel),
     optimizer=_optimizer,
     losses=transformer_losses,
     beta=lambda cfg, cur, epoch: 0.0,  # nothing is fed back: no scheduled sampling
     label="train transformer",
+    adapt_init=widen_plain_weights,
 )

@@ -19,6 +19,7 @@ from keydance.model import rollout
 from keydance.rotations import rotate_y
 from keydance.skeleton import NUM_PARTS, Skeleton
 from keydance.synthesis.follow import follow_factors
+from keydance.synthesis.levels import DEFAULT_LEVEL, FACTOR_MODES, PATH_MODES, check_serves, resolve
 
 
 @dataclass
@@ -29,6 +30,9 @@ class Request:
     trajectory: (N+1, 3) root positions for frames k1..k2 (index 0 and N should be the keys').
     factors: (N+1, 5) velocity factors for frames k1..k2 (index 0 is not used as a control).
     before: optional (J, 3) pose of frame k1-1, for the keyframe's velocity (else zero velocity).
+    path_mode, factor_mode: the controls' forms (``keydance.synthesis.levels``): a path followed
+    exactly or roughly, or none (then ``trajectory`` is only the straight line the predicted root
+    is an offset from); a factor curve, one speed per part, or none (then ``factors`` is unread).
     """
 
     key1: np.ndarray
@@ -36,6 +40,8 @@ class Request:
     trajectory: np.ndarray
     factors: np.ndarray
     before: np.ndarray | None = None
+    path_mode: str = "exact"
+    factor_mode: str = "curve"
 
     @property
     def length(self) -> int:
@@ -49,7 +55,9 @@ def request_arrays(reqs: list[Request], skeleton: Skeleton) -> dict[str, np.ndar
     J = skeleton.num_joints
     r = skeleton.root_index
     out = {"local": np.zeros((B, N + 1, J - 1, 3)), "root": np.zeros((B, N + 1, 3)), "facing": np.zeros((B, N + 1)),
-           "contacts": np.zeros((B, N + 1, 4)), "vel": np.zeros((B, N + 1, J, 3)), "vfac": np.zeros((B, N + 1, NUM_PARTS))}
+           "contacts": np.zeros((B, N + 1, 4)), "vel": np.zeros((B, N + 1, J, 3)), "vfac": np.zeros((B, N + 1, NUM_PARTS)),
+           "path_mode": np.array([PATH_MODES.index(q.path_mode) for q in reqs]),
+           "vfac_mode": np.array([FACTOR_MODES.index(q.factor_mode) for q in reqs])}
     for b, q in enumerate(reqs):
         prev = q.key1 if q.before is None else q.before
         f = compute_features(np.stack([prev, q.key1, q.key2]), skeleton)
@@ -85,14 +93,17 @@ def generate(net, reqs: list[Request], skeleton: Skeleton, batch_size: int = 256
         for s in range(0, len(ids), batch_size):
             chunk = ids[s:s + batch_size]
             world = request_arrays([reqs[i] for i in chunk], skeleton)
+            if (world["path_mode"] == 0).any():
+                check_serves(net, "keys")
             pred = network_positions(net, canonical(world), device)
             o1 = world["facing"][:, 0]
             r1 = world["root"][:, 0].copy()
             r1[:, 1] = 0.0
             pos = rotate_y(pred, np.broadcast_to(o1[:, None], pred.shape[:2])) + r1[:, None, None]
             pos = land_on_keys(pos, np.stack([reqs[i].key1 for i in chunk]), np.stack([reqs[i].key2 for i in chunk]))
-            if follow:
-                pos = follow_factors(pos, world["vfac"][:, 1:], skeleton)
+            given = world["vfac_mode"] > 0  # the following step needs factors to follow
+            if follow and given.any():
+                pos[given] = follow_factors(pos[given], world["vfac"][given, 1:], skeleton)
             for b, i in enumerate(chunk):
                 results[i] = pos[b]
     return results  # type: ignore[return-value]
@@ -119,18 +130,27 @@ def land_on_keys(pred: np.ndarray, key1: np.ndarray, key2: np.ndarray) -> np.nda
     return pos
 
 
-def requests_from_motion(positions: np.ndarray, feats, k1s, N: int) -> list[Request]:
-    """Requests for transitions k1..k1+N of one clip, its own trajectory and factors as controls.
+def requests_from_motion(positions: np.ndarray, feats, k1s, N: int, level: str = DEFAULT_LEVEL) -> list[Request]:
+    """Requests for transitions k1..k1+N of one clip, with its own trajectory and factors as the
+    controls ``level`` reads of them (``keydance.synthesis.levels``; at ``keys`` none: only the
+    two keys and the frame before k1 are read).
 
     positions: (T, J, 3) global cm in skeleton order; feats: its Features.
     """
-    return [Request(positions[k], positions[k + N], feats.root_position[k:k + N + 1].astype(np.float64),
-                    feats.velocity_factors[k:k + N + 1].astype(np.float64),
-                    positions[k - 1] if k > 0 else None) for k in map(int, k1s)]
+    out = []
+    for k in map(int, k1s):
+        c = resolve(level, feats.root_position[k], feats.root_position[k + N], N,
+                    trajectory=feats.root_position[k:k + N + 1], factors=feats.velocity_factors[k:k + N + 1])
+        out.append(Request(positions[k], positions[k + N], c.trajectory, c.factors,
+                           positions[k - 1] if k > 0 else None, c.path_mode, c.factor_mode))
+    return out
 
 
-def model_predict_fn(net, skeleton: Skeleton, batch_size: int = 256, follow: bool = True):
-    """A ``keydance.evaluate.PredictFn`` for a trained network (``follow``: see ``generate``)."""
+def model_predict_fn(net, skeleton: Skeleton, batch_size: int = 256, follow: bool = True,
+                     level: str = DEFAULT_LEVEL):
+    """A ``keydance.evaluate.PredictFn`` for a trained network (``follow``: see ``generate``)
+    given the controls of ``level``; a level the network cannot serve is refused here."""
+    check_serves(net, level)
     from keydance.features import motion_features
 
     cache: dict[int, tuple] = {}
@@ -143,7 +163,7 @@ def model_predict_fn(net, skeleton: Skeleton, batch_size: int = 256, follow: boo
         pos, feats = cache[key]
         reqs = []
         for k1, N in requests:
-            reqs += requests_from_motion(pos, feats, [k1], int(N))
+            reqs += requests_from_motion(pos, feats, [k1], int(N), level)
         return np.stack(generate(net, reqs, skeleton, batch_size=batch_size, follow=follow))
 
     return predict

@@ -66,7 +66,7 @@ def train(cfg, data: list[str], out: str, max_steps: int | None = None, resume: 
                             "training) is not the run's (prepare it with the run's split settings)", run)
     init = None
     if ck is None and getattr(cfg.train, "init_from", ""):
-        init = initial_weights(cfg, td)
+        init = initial_weights(cfg, td, family)
     net, model = build_network(family, cfg, td, ck or init, dist)
     opt = family.optimizer([p for p in net.parameters() if p.requires_grad], cfg)
     loop = TrainingLoop(family, cfg, dist, run, td, net, model, opt, restore(ck, opt, run / "checkpoint-last.pt"),

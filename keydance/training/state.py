@@ -25,11 +25,16 @@ def set_seed(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def initial_weights(cfg, data: TrainingData) -> dict:
+def initial_weights(cfg, data: TrainingData, family: ModelFamily | None = None) -> dict:
     """The checkpoint of ``train.init_from`` (a fine-tune's start), refused unless its network
-    config, skeleton and train/validation/test split are the run's."""
+    config, skeleton and train/validation/test split are the run's (or the family's
+    ``adapt_init`` grows its weights into the run's network)."""
     path = cfg.train.init_from
     ck = load_checkpoint(path)
+    if family is not None and family.adapt_init is not None and ck["config"].get("model") != cfg.to_dict()["model"]:
+        state = family.adapt_init(ck, cfg)
+        if state is not ck["model"]:
+            ck = {**ck, "model": state, "config": {**ck["config"], "model": cfg.to_dict()["model"]}}
     if ck["config"].get("model") != cfg.to_dict()["model"]:
         raise KeydanceError("train.init_from: the checkpoint's network config is not the run's (same preset, "
                             "same model options)", path)

@@ -1,0 +1,100 @@
+"""The levels of control a person gives (SPEC 7b), and the request arrays each one makes.
+
+A level says which root path and which velocity factors the method is handed:
+
+| level | root path | velocity factors |
+| --- | --- | --- |
+| ``recorded`` (the paper's protocol) | the clip's, per frame (``exact``) | the clip's, per frame (``curve``) |
+| ``speeds`` | the clip's, per frame | each part's mean over frames k1+1..k2 (``segment``) |
+| ``sketch`` | a straight line, frame-uniform between the keys' roots (``rough``) | each part's mean |
+| ``keys`` | none: the model predicts it (``none``), the keys' roots exact | none |
+
+``resolve`` turns a level and what the person has (a path, factors, speeds per part) into one
+transition's control arrays in one pass; the evaluation and the product both call it, so a level
+means the same everywhere. Only the five means are read from the in-between frames at ``sketch``,
+those and the root path at ``speeds``, nothing at ``keys``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from keydance.errors import KeydanceError
+from keydance.skeleton import NUM_PARTS
+
+#: The forms of a root path control (index = the flag the network reads).
+PATH_MODES = ("none", "rough", "exact")
+#: The forms of a velocity-factor control.
+FACTOR_MODES = ("none", "segment", "curve")
+#: level -> (path form, factor form).
+LEVELS = {"recorded": ("exact", "curve"), "speeds": ("exact", "segment"),
+          "sketch": ("rough", "segment"), "keys": ("none", "none")}
+DEFAULT_LEVEL = "recorded"
+
+
+def check_level(level: str, source=None) -> str:
+    if level not in LEVELS:
+        raise KeydanceError(f"unknown control level {level!r}; choose {', '.join(LEVELS)}", source)
+    return level
+
+
+def straight_line(root1: np.ndarray, root2: np.ndarray, length: int) -> np.ndarray:
+    """(N+1, 3): the frame-uniform straight line from root1 to root2 (both ends exact)."""
+    a = np.linspace(0.0, 1.0, length + 1)[:, None]
+    return np.asarray(root1, np.float64) * (1.0 - a) + np.asarray(root2, np.float64) * a
+
+
+@dataclass
+class Controls:
+    """One transition's resolved controls: the arrays a request carries and their forms."""
+
+    trajectory: np.ndarray  # (N+1, 3) world cm (for path "none": the straight line, a placeholder)
+    factors: np.ndarray  # (N+1, 5) cm/frame (for factors "none": zeros)
+    path_mode: str
+    factor_mode: str
+
+
+def resolve(level: str, root1: np.ndarray, root2: np.ndarray, length: int,
+            trajectory: np.ndarray | None = None, factors: np.ndarray | None = None,
+            speeds: np.ndarray | None = None) -> Controls:
+    """The controls of one transition of ``length`` frames at ``level``.
+
+    root1, root2: the keys' roots (3,). trajectory: (N+1, 3), read at ``recorded`` and
+    ``speeds``. factors: (N+1, 5) per-frame factors, read at ``recorded``, and at ``speeds`` and
+    ``sketch`` for their means over frames 1..N unless ``speeds`` (5,) gives the per-part speeds."""
+    path_mode, factor_mode = LEVELS[check_level(level)]
+    if path_mode == "exact":
+        if trajectory is None:
+            raise KeydanceError(f"control level {level!r} needs a per-frame root path")
+        traj = np.asarray(trajectory, np.float64)
+    else:
+        traj = straight_line(root1, root2, length)
+    if factor_mode == "none":
+        fac = np.zeros((length + 1, NUM_PARTS))
+    elif factor_mode == "segment":
+        if speeds is None:
+            if factors is None:
+                raise KeydanceError(f"control level {level!r} needs a speed per body part")
+            speeds = np.asarray(factors, np.float64)[1:].mean(0)
+        fac = np.broadcast_to(np.asarray(speeds, np.float64), (length + 1, NUM_PARTS)).copy()
+    else:
+        if factors is None:
+            raise KeydanceError(f"control level {level!r} needs per-frame velocity factors")
+        fac = np.asarray(factors, np.float64)
+    return Controls(traj, fac, path_mode, factor_mode)
+
+
+def serves(net, level: str) -> bool:
+    """Whether a network can be given ``level``: one trained with every control optional serves
+    all; any other takes a path and factors as given, so it serves every level but ``keys``."""
+    if LEVELS[check_level(level)][0] != "none":
+        return True
+    return bool(getattr(getattr(net, "cfg", None), "controls", False))
+
+
+def check_serves(net, level: str, source=None) -> None:
+    if not serves(net, level):
+        raise KeydanceError(f"this checkpoint cannot serve control level {level!r}: it needs a root path "
+                            f"and velocity factors (a model trained with model.controls serves every level)", source)
