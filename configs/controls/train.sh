@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The controls model's recipe: the plain melody Transformer (checkpoints/melody-per-frame-controls.pt)
 # widened to take every control optionally (model.controls) and fine-tuned with each control
-# dropped or coarsened at random per window (control_drop), for 5,500 steps of 32 transitions
+# dropped or coarsened at random per window (control_drop), for 8,000 steps of 32 transitions
 # of 5 to 160 frames; one process on both cores of a 2-core machine. Run again after an
 # interruption: it resumes.
 # Usage: configs/controls/train.sh CACHE RUN [CONFIG]   (CACHE from `keydance prepare ../shared/data/melody`)

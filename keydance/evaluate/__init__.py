@@ -9,9 +9,11 @@ LENGTHS = (10, 50, 100, 150)
 #: Frames between the k1 of consecutive test windows.
 STRIDE = 25
 #: Methods by name (``protocol.predict_fn_for``); ``model`` and ``rmi`` read a checkpoint.
-METHODS = ("model", "interpolation", "interpolation+follow", "rmi")
+METHODS = ("model", "interpolation", "interpolation+follow", "rmi", "matching")
 #: The methods ``protocol.evaluate_checkpoints`` scores unless told otherwise.
 DEFAULT_METHODS = ("interpolation", "model")
 #: A checkpoint's keydance rows: with the velocity-factor following step, without it, or both.
 FOLLOW_CHOICES = ("on", "off", "both")
-SPLITS = ("test", "val", "all")  # which of --data's clips evaluate keeps (the checkpoint's split)
+SPLITS = ("test", "val", "all")
+#: The control levels a method is given (``keydance.synthesis.levels.LEVELS``; here for the CLI).
+LEVELS = ("recorded", "speeds", "sketch", "keys")  # which of --data's clips evaluate keeps (the checkpoint's split)

@@ -33,6 +33,8 @@ from keydance.metrics import DELTA_R, DELTA_V, aggregate, concat, transition_met
 from keydance.evaluate.report import format_markdown, save_report
 from keydance.kinematics import foot_contacts, median_bone_lengths
 from keydance.motion import Motion
+from keydance.synthesis.controls import MAX_LENGTH, MIN_LENGTH
+from keydance.synthesis.levels import DEFAULT_LEVEL, check_level, check_serves
 
 log = logging.getLogger(__name__)
 
@@ -139,31 +141,48 @@ def evaluate_methods(methods: Mapping[str, PredictFn], clips: Sequence[Motion],
 
 # ----- methods by name, and whole runs -----
 
-def predict_fn_for(method: str, checkpoint: str | os.PathLike | None = None, follow: bool = True):
-    """(predict_fn, skeleton or None) for a name of ``METHODS``: the interpolation baseline (with
-    the velocity-factor following step for ``interpolation+follow``), or the model / RMI of
-    ``checkpoint`` (``follow``: the model's following step; the skeleton is the checkpoint's)."""
+def predict_fn_for(method: str, checkpoint: str | os.PathLike | None = None, follow: bool = True,
+                   level: str = DEFAULT_LEVEL, data: Sequence[str | os.PathLike] | None = None):
+    """(predict_fn, skeleton or None) for a name of ``METHODS`` given the controls of ``level``:
+    the interpolation baseline (with the velocity-factor following step for
+    ``interpolation+follow``), motion matching over the training clips of ``checkpoint`` found
+    in ``data`` (default: the folders the checkpoint trained from), or the model / RMI of
+    ``checkpoint`` (``follow``: the model's following step; the skeleton is the checkpoint's).
+    A level the method cannot serve is refused."""
+    check_level(level)
     if method in ("interpolation", "interpolation+follow"):
-        from keydance.baselines.interpolation import predict
+        from keydance.baselines.interpolation import predict_at
 
         if method == "interpolation+follow":
+            if level != DEFAULT_LEVEL:
+                raise KeydanceError("interpolation+follow serves only the recorded control level")
             from keydance.synthesis.follow import following
 
-            return following(predict, None), None
-        return predict, None
+            return following(predict_at(level), None), None
+        return predict_at(level), None
     if checkpoint is None:
         raise KeydanceError(f"--method {method} needs --checkpoint")
     from keydance.checkpoint import build_model, load_checkpoint
 
     ck = load_checkpoint(checkpoint)
+    if method == "matching":
+        from keydance.baselines.matching import MotionMatching
+
+        mm = MotionMatching.from_checkpoint(ck, [str(d) for d in (data or ck.get("data") or [])])
+        return mm.predict_fn(level), mm.skeleton
     if method == "rmi":
         from keydance.baselines.rmi import predict_fn_from_checkpoint
 
+        if level != DEFAULT_LEVEL:
+            raise KeydanceError("an RMI checkpoint serves only the recorded control level", checkpoint)
         return predict_fn_from_checkpoint(ck)
     from keydance.synthesis.inference import model_predict_fn
 
     net, _, skel = build_model(ck)
-    return model_predict_fn(net, skel, follow=follow), skel
+    try:
+        return model_predict_fn(net, skel, follow=follow, level=level), skel
+    except KeydanceError as err:
+        raise KeydanceError(err.message, checkpoint) from None
 
 
 def split_stems(ck: dict, which: str) -> set[str]:
@@ -188,9 +207,12 @@ def _checkpoint_labels(paths: Sequence[str | os.PathLike]) -> list[str]:
     return labels
 
 
-def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, split: str):
+def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, split: str,
+                     levels: Sequence[str] = (DEFAULT_LEVEL,)):
     """({row label: predict_fn}, their common skeleton or None, the stems of the clips every
-    checkpoint assigned to ``split`` ("test" or "val"), or None for ``split="all"``)."""
+    checkpoint assigned to ``split`` ("test" or "val"), or None for ``split="all"``). With
+    ``levels`` other than the recorded one alone, every row is given each level's controls and
+    its label ends in " @ LEVEL"; a level a checkpoint cannot serve is refused."""
     rows: dict[str, PredictFn] = {}
     skeleton = kept = None
     for path, label in zip(checkpoints, _checkpoint_labels(checkpoints)):
@@ -201,6 +223,8 @@ def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, spli
         if ck["config"].get("kind") == "rmi":
             from keydance.baselines.rmi import predict_fn_from_checkpoint
 
+            if any(lv != DEFAULT_LEVEL for lv in levels):
+                raise KeydanceError("an RMI checkpoint serves only the recorded control level", path)
             fn, skel = predict_fn_from_checkpoint(ck)
             rows[f"RMI ({label})"] = fn  # the baseline as published
             if follow == "both":
@@ -209,10 +233,16 @@ def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, spli
                 rows[f"RMI ({label}) + follow"] = following(fn, skel)
         else:
             net, _, skel = build_model(ck)
-            if follow in ("off", "both"):
-                rows[f"{label} (network only)"] = model_predict_fn(net, skel, follow=False)
-            if follow in ("on", "both"):
-                rows[label] = model_predict_fn(net, skel, follow=True)
+            for level in levels:
+                try:
+                    check_serves(net, level)
+                except KeydanceError as err:
+                    raise KeydanceError(str(err.args[0]) if err.args else str(err), path) from None
+                at = level_suffix(level, levels)
+                if follow in ("off", "both"):
+                    rows[f"{label} (network only){at}"] = model_predict_fn(net, skel, follow=False, level=level)
+                if follow in ("on", "both"):
+                    rows[f"{label}{at}"] = model_predict_fn(net, skel, follow=True, level=level)
         if skeleton is not None and skel.name != skeleton.name:
             raise KeydanceError("checkpoints of different skeletons", path)
         skeleton = skel
@@ -220,6 +250,11 @@ def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, spli
             stems = split_stems(ck, split)
             kept = stems if kept is None else kept & stems
     return rows, skeleton, kept
+
+
+def level_suffix(level: str, levels: Sequence[str]) -> str:
+    """A row label's " @ LEVEL", or nothing where the run scores the recorded level alone."""
+    return "" if tuple(levels) == (DEFAULT_LEVEL,) else f" @ {level}"
 
 
 def clip_groups(files: Sequence[Path], pattern: str) -> list[str]:
@@ -259,7 +294,8 @@ def _score_files(files: Sequence[Path], methods: Mapping[str, PredictFn], length
 def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequence[str | os.PathLike] = (),
                          methods: Sequence[str] = DEFAULT_METHODS, lengths: Sequence[int] = LENGTHS, *,
                          stride: int = STRIDE, split: str = "test", follow: str = "on",
-                         group_by: str | None = None) -> dict:
+                         group_by: str | None = None, controls: Sequence[str] = (DEFAULT_LEVEL,),
+                         matching_k: int | None = None) -> dict:
     """Score checkpoints and the interpolation baselines on the clips under ``data``.
 
     Rows: "Interpolation" and "Interpolation + follow" where ``methods`` names them, then per
@@ -270,7 +306,17 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
     checkpoints and recipes are chosen), ``"all"`` every clip. Returns the run
     ``{"clips", "protocol": {lengths, stride, split}, "results", "markdown"}``. ``group_by`` (a
     regular expression on clip names) adds a row per group beside each overall row.
+
+    ``controls``: the control levels (``keydance.synthesis.levels``) every row is given, each
+    row once per level, labelled "ROW @ LEVEL" unless the level is the recorded one alone.
+    ``matching`` (a method) is motion matching over the first checkpoint's training clips, found
+    in ``data`` (``keydance.baselines.matching``; ``matching_k`` its K, else the default).
     """
+    for level in controls:
+        check_level(level)
+    if not controls:
+        raise KeydanceError("--controls names no level")
+    check_protocol(lengths, stride)
     for name in methods:
         if name not in METHODS:
             raise KeydanceError(f"unknown method {name!r}; choose {', '.join(METHODS)}")
@@ -278,10 +324,25 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
         raise KeydanceError(f"follow must be one of {', '.join(FOLLOW_CHOICES)}, got {follow!r}")
     if split not in SPLITS:
         raise KeydanceError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
-    rows, skeleton, kept = _checkpoint_rows(checkpoints, follow, split)
+    rows, skeleton, kept = _checkpoint_rows(checkpoints, follow, split, controls)
+    if "matching" in methods:
+        if not checkpoints:
+            raise KeydanceError("--methods matching needs --checkpoint (its training clips are the database)")
+        from keydance.baselines.matching import MotionMatching
+        from keydance.checkpoint import load_checkpoint
+
+        mm = MotionMatching.from_checkpoint(load_checkpoint(checkpoints[0]), [str(d) for d in data],
+                                            **({} if matching_k is None else {"k": matching_k}))
+        rows = {f"Motion matching{level_suffix(lv, controls)}": mm.predict_fn(lv) for lv in controls} | rows
     for name, label in (("interpolation+follow", "Interpolation + follow"), ("interpolation", "Interpolation")):
         if name in methods:
-            rows = {label: predict_fn_for(name)[0], **rows}
+            if name == "interpolation":
+                from keydance.baselines.interpolation import predict_at
+
+                base = {f"{label}{level_suffix(lv, controls)}": predict_at(lv) for lv in controls}
+            else:
+                base = {label: predict_fn_for(name)[0]}
+            rows = base | rows
     if not rows:
         raise KeydanceError("nothing to evaluate: give --checkpoint and/or --methods interpolation")
     from keydance.data.cache import find_clips
@@ -292,8 +353,26 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
         if not files:
             which = "test" if split == "test" else "validation"
             raise KeydanceError(f"none of the checkpoint's {which} clips is in --data (use --split all)")
-    protocol = {"lengths": list(lengths), "stride": stride, "split": split, "group_by": group_by}
-    return _score_files(files, rows, lengths, stride, protocol, group_by, skeleton=skeleton)
+    protocol = {"lengths": list(lengths), "stride": stride, "split": split, "group_by": group_by,
+                "controls": list(controls)}
+    run = _score_files(files, rows, lengths, stride, protocol, group_by, skeleton=skeleton)
+    first = next(iter(run["results"].values()))
+    for n, m in first["lengths"].items():
+        if m["count"] == 0:
+            raise KeydanceError(f"--lengths {n}: no transition of {n} frames fits in the {len(files)} clip(s) "
+                                f"given (a clip needs at least {n + 2} frames)")
+    return run
+
+
+def check_protocol(lengths: Sequence[int], stride: int) -> None:
+    """Refuse lengths and strides no transition can be cut with."""
+    if stride < 1:
+        raise KeydanceError(f"--stride must be at least 1, got {stride}")
+    if not lengths:
+        raise KeydanceError("--lengths names no length")
+    for n in lengths:
+        if not MIN_LENGTH <= n <= MAX_LENGTH:
+            raise KeydanceError(f"--lengths {n}: a transition is {MIN_LENGTH} to {MAX_LENGTH} frames")
 
 
 def run_evaluation(paths: Sequence[str | os.PathLike], methods: Mapping[str, PredictFn] | None = None,

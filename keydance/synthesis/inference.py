@@ -167,3 +167,36 @@ def model_predict_fn(net, skeleton: Skeleton, batch_size: int = 256, follow: boo
         return np.stack(generate(net, reqs, skeleton, batch_size=batch_size, follow=follow))
 
     return predict
+
+
+def generate_chain(net, skeleton: Skeleton, keys: np.ndarray, frames, level: str = DEFAULT_LEVEL, *,
+                   trajectory: np.ndarray | None = None, factors: np.ndarray | None = None,
+                   speeds: np.ndarray | None = None, before: np.ndarray | None = None,
+                   follow: bool = False, device="cpu") -> np.ndarray:
+    """A chain of keys filled at one control level: (frames[-1] - frames[0] + 1, J, 3) world cm,
+    every key exactly at its frame.
+
+    keys: (K, J, 3) key poses at the increasing ``frames`` (K >= 2). trajectory (T, 3) and
+    factors (T, 5) cover frames[0]..frames[-1] where the level reads them; speeds (K-1, 5) or
+    (5,): one speed per part for each segment, in place of the factors' means. before: (J, 3)
+    the pose of the frame before the first key (motion the animator has), else none. Each later
+    key's velocity is read from the frame the segment before it generated."""
+    frames = [int(f) for f in frames]
+    k0 = frames[0]
+    out = [np.asarray(keys[0], np.float64)[None]]
+    prev = before
+    for i in range(len(frames) - 1):
+        a, b = frames[i] - k0, frames[i + 1] - k0
+        N = b - a
+        seg_speeds = None if speeds is None else np.asarray(speeds, np.float64).reshape(-1, NUM_PARTS)[
+            min(i, len(np.asarray(speeds).reshape(-1, NUM_PARTS)) - 1)]
+        r = skeleton.root_index
+        c = resolve(level, keys[i][r], keys[i + 1][r], N,
+                    trajectory=None if trajectory is None else trajectory[a:b + 1],
+                    factors=None if factors is None else factors[a:b + 1], speeds=seg_speeds)
+        q = Request(np.asarray(keys[i], np.float64), np.asarray(keys[i + 1], np.float64), c.trajectory, c.factors,
+                    prev, c.path_mode, c.factor_mode)
+        seg = generate(net, [q], skeleton, device=device, follow=follow)[0]
+        out.append(seg[1:])
+        prev = seg[-2]
+    return np.concatenate(out)
