@@ -178,7 +178,11 @@ def slim_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, example: str
     if example is not None:
         ck["examples"] = example_from(ck, example, example_start)
     if version is not None:
-        ck["version"] = str(version)  # the name a shipped model goes by (its card's title)
+        version = str(version)
+        if not version.strip() or not version.isprintable() or len(version) > 100:
+            raise KeydanceError("--version must be a name of 1 to 100 printable characters on one line, got "
+                                f"{version!r}")
+        ck["version"] = version  # the name a shipped model goes by (its card's title)
     save_checkpoint(ck, dst)
     return ck
 

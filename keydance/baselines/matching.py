@@ -73,7 +73,7 @@ class _Index:
     starts: (W,) index into the concatenated database frames of each window's k1.
     prev: (W,) the frame its start velocity is taken against (k1 - 1, or k1 at a piece's start).
     mean, scale: (D,) the per-dimension centre and the per-block scale (repeated over its dims).
-    features: (W, D) float32 normalised match features; sq_norms: (W,) their squared norms.
+    features: (W, D) normalised match features; sq_norms: (W,) their squared norms.
     """
 
     starts: np.ndarray
@@ -195,7 +195,8 @@ class MotionMatching:
                 sub = Features(**{f: v[i:j] for f, v in feats.as_dict().items()})
                 out.append(Clip(name, str(path), "train", sub, np.zeros(0), (i, j)))
         if not out:
-            raise KeydanceError(f"none of the checkpoint's training clips is under {', '.join(map(str, data_paths))}")
+            where = ", ".join(map(str, data_paths))
+            raise KeydanceError(f"none of the checkpoint's training clips is under {where}")
         log.info("motion matching: %d training pieces of %d clips, %d frames", len(out),
                  len({c.name for c in out}), sum(c.features.num_frames for c in out))
         return cls(out, skel, k, weights)
@@ -221,17 +222,16 @@ class MotionMatching:
             if not len(starts):
                 raise KeydanceError(f"no training stretch is longer than {length} frames, so motion matching "
                                     f"has no window for N={length}")
-            prev = np.where((starts > 0) & (self.piece_of[np.maximum(starts - 1, 0)] == self.piece_of[starts]),
-                            starts - 1, starts)
+            before = np.maximum(starts - 1, 0)
+            prev = np.where((starts > 0) & (self.piece_of[before] == self.piece_of[starts]), before, starts)
             e = starts + length
             blocks = _blocks(self.local[starts], self.local[e], self.root[starts], self.root[e],
                              self.facing[starts], self.facing[e], self.local[prev], self.root[prev])
             mean = np.concatenate([b.mean(0) for b in blocks])
             scale = np.concatenate([np.full(b.shape[1], (np.sqrt(b.var(0).sum()) + 1e-6) / w)
                                     for b, w in zip(blocks, self.weights)])
-            feats = ((np.concatenate(blocks, 1) - mean) / scale).astype(np.float32)
-            self._indexes[length] = _Index(starts, prev, mean, scale, feats,
-                                           (feats.astype(np.float64) ** 2).sum(1))
+            feats = (np.concatenate(blocks, 1) - mean) / scale
+            self._indexes[length] = _Index(starts, prev, mean, scale, feats, (feats ** 2).sum(1))
         return self._indexes[length]
 
     def window_frames(self, length: int) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -259,8 +259,8 @@ class MotionMatching:
         if length < 1:
             raise KeydanceError(f"transition length must be at least 1 frame, got {length}")
         if k1.size and (k1.min() < 0 or k1.max() + length > motion.num_frames - 1):
-            raise KeydanceError(f"a transition of N={length} lies outside the clip's {motion.num_frames} frames",
-                                motion.source)
+            raise KeydanceError(f"a transition of N={length} lies outside the clip's "
+                                f"{motion.num_frames} frames", motion.source)
         pos = motion.select(skel.joints)
         rows = np.concatenate([np.maximum(k1 - 1, 0), k1, k1 + length])  # the only frames read
         keys = np.asarray(pos[rows], np.float64)  # (3B, J, 3)
@@ -281,13 +281,17 @@ class MotionMatching:
     def _nearest(self, local, root, facing, length: int, k: int | None):
         ix = self.index(length)
         k = min(int(k or self.k), len(ix.starts))
-        q = np.concatenate(_blocks(local[1], local[2], root[1], root[2], facing[1], facing[2], local[0], root[0]), 1)
+        q = np.concatenate(_blocks(local[1], local[2], root[1], root[2], facing[1], facing[2],
+                                   local[0], root[0]), 1)
         q = (q - ix.mean) / ix.scale  # (B, D)
         starts, dists = [], []
         for c in range(0, len(q), QUERY_CHUNK):
             qc = q[c:c + QUERY_CHUNK]
-            d2 = (qc ** 2).sum(1, keepdims=True) + ix.sq_norms[None] - 2.0 * (qc @ ix.features.T.astype(np.float64))
-            near = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < d2.shape[1] else np.tile(np.arange(k), (len(qc), 1))
+            d2 = (qc ** 2).sum(1, keepdims=True) + ix.sq_norms[None] - 2.0 * (qc @ ix.features.T)  # (b, W)
+            if k < d2.shape[1]:
+                near = np.argpartition(d2, k - 1, axis=1)[:, :k]
+            else:
+                near = np.tile(np.arange(k), (len(qc), 1))
             dn = np.take_along_axis(d2, near, 1)
             order = np.argsort(dn, axis=1, kind="stable")
             starts.append(ix.starts[np.take_along_axis(near, order, 1)])
@@ -328,7 +332,8 @@ class MotionMatching:
             rm = rotate_y(self.root[frames] - origin[:, None], -self.facing[g])  # (B, N+1, 3)
             aa = a[..., None, None]
             lb = lm + (local[1] - lm[:, 0])[:, None] * (1 - aa) + (local[2] - lm[:, N])[:, None] * aa
-            end = fm[:, N] + shortest_turn(turn - fm[:, N])  # the match's turn, bent the shorter way to the key's
+            # the match's own turn, bent the shorter way round onto the key's
+            end = fm[:, N] + shortest_turn(turn - fm[:, N])
             fb = fm + (end - fm[:, N])[:, None] * a
             rb = (rm + (root1c - rm[:, 0])[:, None] * (1 - a[..., None])
                   + (root2c - rm[:, N])[:, None] * a[..., None])
@@ -337,7 +342,8 @@ class MotionMatching:
             sum_dir += _unit(fb)
         mean_facing = np.arctan2(sum_dir[..., 1], sum_dir[..., 0])  # circular mean, (B, N+1)
         root_w = rotate_y(sum_root / K, o1) + r1[:, None]
-        pos = positions_from_features(root_w, o1[:, None] + mean_facing, sum_local / K, self.skeleton.root_index)
+        pos = positions_from_features(root_w, o1[:, None] + mean_facing, sum_local / K,
+                                      self.skeleton.root_index)
         if path is not None:
             r = self.skeleton.root_index
             pos = pos + (np.asarray(path, np.float64) - pos[:, :, r])[:, :, None]

@@ -281,6 +281,11 @@ def _score_files(files: Sequence[Path], methods: Mapping[str, PredictFn], length
 
     groups = clip_groups(files, group_by) if group_by else None
     clips = [load_motion(f, **load) for f in files]
+    longest = max((c.num_frames for c in clips), default=0)
+    for n in lengths:
+        if len(window_starts(longest, int(n), stride)) == 0:
+            raise KeydanceError(f"--lengths {n}: no transition of {n} frames fits in the {len(clips)} clip(s) given "
+                                f"(the longest has {longest} frames; a transition needs {int(n) + 2})")
     scored = evaluate_methods(methods, clips, lengths, stride=stride, groups=groups)
     results = {}
     for name, res in scored.items():
@@ -355,13 +360,7 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
             raise KeydanceError(f"none of the checkpoint's {which} clips is in --data (use --split all)")
     protocol = {"lengths": list(lengths), "stride": stride, "split": split, "group_by": group_by,
                 "controls": list(controls)}
-    run = _score_files(files, rows, lengths, stride, protocol, group_by, skeleton=skeleton)
-    first = next(iter(run["results"].values()))
-    for n, m in first["lengths"].items():
-        if m["count"] == 0:
-            raise KeydanceError(f"--lengths {n}: no transition of {n} frames fits in the {len(files)} clip(s) "
-                                f"given (a clip needs at least {n + 2} frames)")
-    return run
+    return _score_files(files, rows, lengths, stride, protocol, group_by, skeleton=skeleton)
 
 
 def check_protocol(lengths: Sequence[int], stride: int) -> None:

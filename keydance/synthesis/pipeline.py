@@ -35,6 +35,7 @@ from keydance.synthesis import controls, ik, ranges
 from keydance.synthesis import variants as variants_
 from keydance.synthesis.export import export_motion, rig_from_keyframes, save_candidate
 from keydance.synthesis.keyframes import Keyframe, clip_controls, normalise_keyframes
+from keydance.synthesis.levels import serves
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +78,8 @@ class Synthesis:
     warnings: list[str] = field(default_factory=list)
     keyframe_error: float = 0.0  # max cm between a keyframe pose and the exported frame
     variant_spread: float | None = None  # mean per-joint cm between candidates, over pairs
+    path_mode: str = "exact"  # how the root path was given (keydance.synthesis.levels.PATH_MODES)
+    factor_mode: str = "curve"  # how the velocity factors were given (FACTOR_MODES)
 
     # The first candidate's arrays, for the common one-candidate case.
     @property
@@ -179,13 +182,25 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
         fps = next((k.motion.fps for k in keys if k.motion is not None), DEFAULT_FPS.get(skel.name, FALLBACK_FPS))
 
     key_facing = facing_angle(np.stack([k.pose for k in keys]), skel)
-    path, spec, factors = _controls(keys, key_frames, lengths, skel, key_facing, trajectory, stats,
-                                    (part_factors, velocity_curve, velocity_scale, part_scale))
-    messages = ranges.check_ranges(path, factors, stats)
+    c = _controls(keys, key_frames, lengths, skel, key_facing, trajectory, stats,
+                  (part_factors, velocity_curve, velocity_scale, part_scale), serves(net, "keys"))
+    path, spec, factors = c.path, c.spec, c.factors
+    messages = ranges.check_ranges(path if c.path_mode != "none" else None,
+                                   factors if c.factor_mode != "none" else None, stats)
     rng = np.random.default_rng(seed)
+    first = _generate(net, skel, keys, key_frames, [(path, factors)], device, follow, c.path_mode, c.factor_mode)
+    if c.path_mode == "none" or c.factor_mode == "none":
+        # The model chose the path or the speeds: the variants vary its own choice (its root
+        # path followed roughly, its speeds per segment), so that the candidates differ.
+        path = first[0][:, skel.root_index] if c.path_mode == "none" else path
+        factors = velocity_factors(velocities(first[0]), skel) if c.factor_mode == "none" else factors
+        modes = ("rough" if c.path_mode == "none" else c.path_mode,
+                 "segment" if c.factor_mode == "none" else c.factor_mode)
+    else:
+        modes = (c.path_mode, c.factor_mode)
     plans = [(path, factors)] + [variants_.perturb(path, factors, key_frames, key_facing, rng, lateral_cm,
                                                    factor_fraction) for _ in range(variants - 1)]
-    raw = _generate(net, skel, keys, key_frames, plans, device, follow)
+    raw = first + (_generate(net, skel, keys, key_frames, plans[1:], device, follow, *modes) if variants > 1 else [])
     _require_finite(raw, "the network's output")
     rig, reference = rig_from_keyframes(keys, skel, key_frames, fps)
     candidates = [_post_process(raw_c, traj, fac, key_frames, skel, rig, reference, foot_lock, fps)
@@ -194,7 +209,7 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     key_err = _keyframe_error(candidates, keys, key_frames, messages)
     return Synthesis(candidates=candidates, key_frames=key_frames, keyframes=keys, lengths=lengths, skeleton=skel,
                      fps=float(fps), trajectory_spec=spec, warnings=messages, keyframe_error=key_err,
-                     variant_spread=_variant_spread(candidates))
+                     variant_spread=_variant_spread(candidates), path_mode=c.path_mode, factor_mode=c.factor_mode)
 
 
 def _skating(v: float) -> str:
@@ -227,18 +242,26 @@ def _target_factors(clip_factors: np.ndarray | None, stats: Mapping, T: int,
 
 
 def _generate(net, skel: Skeleton, keys: list[Keyframe], key_frames: np.ndarray, plans, device,
-              follow: bool = True) -> list[np.ndarray]:
-    """Every segment of every candidate in one ``generate`` call; (T, J, 3) per candidate."""
+              follow: bool = True, path_mode: str = "exact", factor_mode: str = "curve") -> list[np.ndarray]:
+    """Every segment of every candidate in one ``generate`` call; (T, J, 3) per candidate. The
+    controls' forms (``keydance.synthesis.levels``) say what each segment reads of a plan: with
+    no path, only the straight line between its keys' roots; with speeds, each part's mean."""
     import torch
 
     from keydance.synthesis.inference import Request, generate
+    from keydance.synthesis.levels import straight_line
 
     reqs = []
+    r = skel.root_index
     for traj, fac in plans:
         for i in range(len(keys) - 1):
             f0, f1 = int(key_frames[i]), int(key_frames[i + 1])
-            reqs.append(Request(key1=keys[i].pose, key2=keys[i + 1].pose, trajectory=traj[f0:f1 + 1],
-                                factors=fac[f0:f1 + 1], before=keys[i].before))
+            seg = traj[f0:f1 + 1] if path_mode != "none" else straight_line(keys[i].pose[r], keys[i + 1].pose[r], f1 - f0)
+            sf = fac[f0:f1 + 1]
+            if factor_mode == "segment":
+                sf = np.broadcast_to(sf[1:].mean(0), sf.shape).copy()
+            reqs.append(Request(key1=keys[i].pose, key2=keys[i + 1].pose, trajectory=seg, factors=sf,
+                                before=keys[i].before, path_mode=path_mode, factor_mode=factor_mode))
     with torch.inference_mode():
         segs = generate(net, reqs, skel, device=device, follow=follow)
     out = []
@@ -251,17 +274,55 @@ def _generate(net, skel: Skeleton, keys: list[Keyframe], key_frames: np.ndarray,
     return out
 
 
+class ResolvedControls(NamedTuple):
+    """A request's controls resolved in one pass: the arrays and the forms the network gets."""
+
+    path: np.ndarray  # (T, 3) cm, world: the root path (where path_mode is "none", a placeholder)
+    spec: str  # the trajectory as the summary names it
+    factors: np.ndarray  # (T, 5) cm/frame (where factor_mode is "none", the training median)
+    path_mode: str  # keydance.synthesis.levels.PATH_MODES
+    factor_mode: str  # keydance.synthesis.levels.FACTOR_MODES
+
+
 def _controls(keys: list[Keyframe], key_frames: np.ndarray, lengths: list[int], skel: Skeleton,
-              key_facing: np.ndarray, trajectory: str | None, stats: Mapping, factor_options: tuple):
-    """(root path (T, 3), its resolved spec, target factors (T, 5)) of a request: the trajectory
-    through the keyframes' roots, and the factors of ``_target_factors`` (``factor_options``:
-    part_factors, velocity_curve, velocity_scale, part_scale)."""
+              key_facing: np.ndarray, trajectory: str | None, stats: Mapping, factor_options: tuple,
+              optional: bool = False) -> ResolvedControls:
+    """The controls of a request: the trajectory through the keyframes' roots, the factors of
+    ``_target_factors`` (``factor_options``: part_factors, velocity_curve, velocity_scale,
+    part_scale), and their forms.
+
+    With a model that takes every control optionally (``optional``), what the person did not
+    give is left to it: keys from different clips (or poses) and no ``trajectory``: no path, the
+    model predicts it; a drawn path (line, spline, arc) is followed roughly (its height is the
+    model's), the clip's path or one with a jump or squat exactly; no factor option and no
+    reference clip: no factors; scales or part factors: one speed per part and segment; a
+    velocity curve or the clip's own factors: the curve. Any other model gets every control."""
     key_roots = np.stack([k.pose for k in keys])[:, skel.root_index]
     clip_path, clip_factors = clip_controls(keys, key_frames, lengths, skel)
     path, spec = controls.make_trajectory(trajectory, key_roots, key_frames, key_facing, clip_path)
     path[key_frames] = key_roots  # the keyframes' roots are where the path must pass
     factors = _target_factors(clip_factors, stats, int(key_frames[-1]) + 1, *factor_options)
-    return path, spec, factors
+    if not optional:
+        return ResolvedControls(path, spec, factors, "exact", "curve")
+    part_factors, velocity_curve, velocity_scale, part_scale = factor_options
+    if trajectory is None and clip_path is None:
+        path_mode, spec = "none", "predicted by the model"
+    elif spec.startswith("clip") or "jump" in spec or "squat" in spec or not _is_drawn(spec):
+        path_mode = "exact"
+    else:
+        path_mode = "rough"
+    if clip_factors is not None or velocity_curve is not None:
+        factor_mode = "curve"
+    elif part_factors or part_scale or velocity_scale != 1.0:
+        factor_mode = "segment"
+    else:
+        factor_mode = "none"
+    return ResolvedControls(path, spec, factors, path_mode, factor_mode)
+
+
+def _is_drawn(spec: str) -> bool:
+    """A generated path's spec (line, spline, arc), not a file of points."""
+    return spec.split(":")[0].split("+")[0] in ("line", "spline", "arc")
 
 
 def _check_variants(variants) -> None:
@@ -323,7 +384,13 @@ def summary_lines(result: Synthesis) -> list[str]:
     lines.append("mean velocity factors target / generated (cm/frame): " + ", ".join(
         f"{p} {t:.2f}/{g:.2f}" for p, t, g in zip(PART_NAMES, tgt, gen)))
     root_err = np.linalg.norm(result.generated_trajectory - result.trajectory, axis=-1).mean()
-    lines.append(f"root path: mean {root_err:.1f} cm from the target")
+    if result.path_mode == "none":
+        lines.append("root path: predicted by the model from the keys")
+    else:
+        lines.append(f"root path: mean {root_err:.1f} cm from the target"
+                     + (" (followed roughly: its height is the model's)" if result.path_mode == "rough" else ""))
+    if result.factor_mode == "none":
+        lines.append("velocity factors: chosen by the model (none given)")
     # How far the last generated frame of each segment was from the keyframe it arrives at.
     step = np.linalg.norm(np.diff(result.positions, axis=0), axis=-1).mean(axis=1)  # (T-1,) cm per joint
     arrive = step[result.key_frames[1:] - 1]

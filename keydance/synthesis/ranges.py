@@ -21,6 +21,10 @@ def check_ranges(trajectory: np.ndarray, factors: np.ndarray, stats: Mapping) ->
     frame by frame against the training range.
     """
     msgs = []
+    if trajectory is None:  # no path given (the model predicts it): nothing to check
+        trajectory = np.zeros((0, 3))
+    if factors is None:
+        factors = np.zeros((0, 5))
     if len(trajectory) >= 2 and "root_speed_p99" in stats:
         speed = window_mean(np.linalg.norm(np.diff(trajectory[:, [0, 2]], axis=0), axis=-1)[:, None])[:, 0]
         lim = float(stats["root_speed_p99"])
@@ -28,7 +32,7 @@ def check_ranges(trajectory: np.ndarray, factors: np.ndarray, stats: Mapping) ->
             t = int(speed.argmax()) + 1 + min(CHECK_WINDOW, len(trajectory) - 1) // 2
             msgs.append(f"root speed reaches {speed.max():.2f} cm/frame around frame {t}, {speed.max() - lim:.2f} "
                         f"above the training data's 99th percentile {lim:.2f} cm/frame")
-    if "root_height_range" in stats:
+    if "root_height_range" in stats and len(trajectory):
         lo, hi = (float(v) for v in stats["root_height_range"])
         y = trajectory[:, 1]
         if y.max() > hi:
