@@ -51,6 +51,9 @@ def main() -> int:
     ap.add_argument("--thirds", action="store_true",
                     help="also split the transitions into thirds by their requested mean factor at scale 1 "
                          "(calm, middle, lively) and print each third's slope and reference")
+    ap.add_argument("--controls", choices=("recorded", "speeds"), default="recorded",
+                    help="the control level: the clip's per-frame factors times s (recorded), or each part's "
+                         "mean over the transition times s (speeds); the clip's own root path in both")
     ap.add_argument("--window", choices=("mixed", "requested"), default="mixed",
                     help="a diagnostic: 'requested' feeds the velocity-factor controller the requested factors "
                          "on past frames too, instead of the ones the network produced (the paper's mixture)")
@@ -71,6 +74,7 @@ def main() -> int:
     N = args.length
     motions, jobs = transitions(clips, N, args.stride, args.per_clip)
     print(f"{args.checkpoint}: {len(jobs)} transitions of N = {N} on {len(clips)} {args.split} clips, "
+          f"control level {args.controls}, "
           f"{'with' if args.follow else 'without'} the following step"
           + ("; the factor window holds requested factors only (diagnostic)" if args.window == "requested" else ""))
     rec_acc = float(np.mean([_acceleration(motions[p][k:k + N + 1]) for p, k in jobs]))
@@ -81,7 +85,8 @@ def main() -> int:
     for s in SCALES:
         req, gen, acc, flo, pinned = [], [], [], [], []
         for p, k in jobs:
-            r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], velocity_scale=s, follow=args.follow)
+            r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], velocity_scale=s, follow=args.follow,
+                           controls=args.controls)
             requested = r.target_factors[1:N].mean(axis=0)  # (5,)
             req.append(requested)
             gen.append(r.generated_factors[1:N].mean(axis=0))

@@ -35,7 +35,7 @@ from keydance.synthesis import controls, ik, ranges
 from keydance.synthesis import variants as variants_
 from keydance.synthesis.export import export_motion, rig_from_keyframes, save_candidate
 from keydance.synthesis.keyframes import Keyframe, clip_controls, normalise_keyframes
-from keydance.synthesis.levels import serves
+from keydance.synthesis.levels import LEVELS, check_serves, serves
 
 log = logging.getLogger(__name__)
 
@@ -146,7 +146,8 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
                velocity_curve: str | os.PathLike | None = None, part_factors: Mapping[str, float] | None = None,
                foot_lock: bool = False, variants: int = 1, seed: int = 0, fps: float | None = None,
                device: str = "cpu", lateral_cm: float = variants_.VARIANT_LATERAL_CM,
-               factor_fraction: float = variants_.VARIANT_FACTOR_FRACTION, follow: bool = True) -> Synthesis:
+               factor_fraction: float = variants_.VARIANT_FACTOR_FRACTION, follow: bool = True,
+               controls: str | None = None) -> Synthesis:
     """Generate a dance through ``keyframes``.
 
     checkpoint: a .pt path, a loaded checkpoint dict, or a ``LoadedModel`` (``load_model``'s:
@@ -168,6 +169,11 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
         part and segment), seeded by ``seed``.
     follow: make each segment obey its velocity factors after the network (``keydance.synthesis.follow``);
         False keeps the network's own speeds.
+    controls: a control level (``keydance.synthesis.levels.LEVELS``) saying how the path and the
+        factors above are read: ``recorded`` every frame of both, ``speeds`` the path and each
+        part's mean per segment, ``sketch`` the path roughly and the means, ``keys`` neither.
+        Default: what the person gave decides (see ``_controls``); a model without
+        ``model.controls`` gets every control as given.
     Controls outside the training data's range issue ``controls.ControlWarning`` (also listed
     in ``Synthesis.warnings``); bad input raises ``KeydanceError``.
     """
@@ -184,6 +190,11 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     key_facing = facing_angle(np.stack([k.pose for k in keys]), skel)
     c = _controls(keys, key_frames, lengths, skel, key_facing, trajectory, stats,
                   (part_factors, velocity_curve, velocity_scale, part_scale), serves(net, "keys"))
+    if controls is not None:
+        check_serves(net, controls)
+        path_mode, factor_mode = LEVELS[controls]
+        c = c._replace(path_mode=path_mode, factor_mode=factor_mode,
+                       spec="predicted by the model" if path_mode == "none" else c.spec)
     path, spec, factors = c.path, c.spec, c.factors
     messages = ranges.check_ranges(path if c.path_mode != "none" else None,
                                    factors if c.factor_mode != "none" else None, stats)
