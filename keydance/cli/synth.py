@@ -72,7 +72,7 @@ def _synthesize(args) -> None:
         result = synthesize(model, keys, args.lengths, trajectory=args.trajectory,
                             velocity_scale=args.velocity_scale, part_scale=part_scale, velocity_curve=args.velocity_curve, part_factors=part_factors,
                             foot_lock=args.foot_lock, variants=args.variants, seed=args.seed, device=args.device,
-                            follow=not args.no_follow)
+                            follow=not args.no_follow, controls=args.controls)
     try:
         with staged_writes():  # all of them, or (on any failure) none
             written = [result.save(out, variant=k, inputs=inputs, rigid_bones=args.rigid_bones)
@@ -115,8 +115,14 @@ def register(sub) -> None:
     s.add_argument("--lengths", nargs="+", required=True, type=int, metavar="N",  # checked per segment, named
                    help=LENGTH.help("frames between consecutive keyframes, each"))
     s.add_argument("--trajectory", metavar="SPEC",
-                   help="clip (default with one clip), spline (default otherwise), line, arc:RADIUS_CM, "
-                        "jump:HEIGHT_CM[:FRAMES], squat:DEPTH_CM[:FRAMES], BASE+jump:H, or a CSV of frame,x,y,z")
+                   help="clip (default with one clip), spline, line, arc:RADIUS_CM, "
+                        "jump:HEIGHT_CM[:FRAMES], squat:DEPTH_CM[:FRAMES], BASE+jump:H, or a CSV of frame,x,y,z; "
+                        "without it and with keys from several clips, a model trained with every control "
+                        "optional predicts the path (else spline)")
+    s.add_argument("--controls", choices=("recorded", "speeds", "sketch", "keys"), metavar="LEVEL",
+                   help="how the path and factors given are read: recorded (every frame), speeds (the path, "
+                        "each part's mean speed per segment), sketch (the path roughly, the means), keys "
+                        "(neither: the model chooses); default: from what is given")
     s.add_argument("--velocity-scale", type=VELOCITY_SCALE.arg, default=1.0, metavar="S",
                    help=VELOCITY_SCALE.help("multiply every velocity factor"))
     s.add_argument("--part-scale", metavar="PART=S,...",
