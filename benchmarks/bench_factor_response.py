@@ -86,7 +86,7 @@ def main() -> int:
         req, gen, acc, flo, pinned = [], [], [], [], []
         for p, k in jobs:
             r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], velocity_scale=s, follow=args.follow,
-                           controls=args.controls)
+                           level=args.controls)
             requested = r.target_factors[1:N].mean(axis=0)  # (5,)
             req.append(requested)
             gen.append(r.generated_factors[1:N].mean(axis=0))

@@ -11,10 +11,10 @@ import argparse
 import logging
 import sys
 
-from keydance.cli import data, evaluate, synth, train
+from keydance.cli import data, evaluate, models, studio, synth, train
 from keydance.cli.errors import guarded
 
-GROUPS = (data, train, synth, evaluate)
+GROUPS = (data, train, synth, evaluate, models, studio)
 
 
 class Parser(argparse.ArgumentParser):

@@ -72,7 +72,7 @@ def _synthesize(args) -> None:
         result = synthesize(model, keys, args.lengths, trajectory=args.trajectory,
                             velocity_scale=args.velocity_scale, part_scale=part_scale, velocity_curve=args.velocity_curve, part_factors=part_factors,
                             foot_lock=args.foot_lock, variants=args.variants, seed=args.seed, device=args.device,
-                            follow=not args.no_follow, controls=args.controls)
+                            follow=not args.no_follow, level=args.controls)
     try:
         with staged_writes():  # all of them, or (on any failure) none
             written = [result.save(out, variant=k, inputs=inputs, rigid_bones=args.rigid_bones)

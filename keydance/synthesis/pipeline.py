@@ -147,7 +147,7 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
                foot_lock: bool = False, variants: int = 1, seed: int = 0, fps: float | None = None,
                device: str = "cpu", lateral_cm: float = variants_.VARIANT_LATERAL_CM,
                factor_fraction: float = variants_.VARIANT_FACTOR_FRACTION, follow: bool = True,
-               controls: str | None = None) -> Synthesis:
+               level: str | None = None) -> Synthesis:
     """Generate a dance through ``keyframes``.
 
     checkpoint: a .pt path, a loaded checkpoint dict, or a ``LoadedModel`` (``load_model``'s:
@@ -169,7 +169,7 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
         part and segment), seeded by ``seed``.
     follow: make each segment obey its velocity factors after the network (``keydance.synthesis.follow``);
         False keeps the network's own speeds.
-    controls: a control level (``keydance.synthesis.levels.LEVELS``) saying how the path and the
+    level: a control level (``keydance.synthesis.levels.LEVELS``) saying how the path and the
         factors above are read: ``recorded`` every frame of both, ``speeds`` the path and each
         part's mean per segment, ``sketch`` the path roughly and the means, ``keys`` neither.
         Default: what the person gave decides (see ``_controls``); a model without
@@ -190,9 +190,9 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     key_facing = facing_angle(np.stack([k.pose for k in keys]), skel)
     c = _controls(keys, key_frames, lengths, skel, key_facing, trajectory, stats,
                   (part_factors, velocity_curve, velocity_scale, part_scale), serves(net, "keys"))
-    if controls is not None:
-        check_serves(net, controls)
-        path_mode, factor_mode = LEVELS[controls]
+    if level is not None:
+        check_serves(net, level)
+        path_mode, factor_mode = LEVELS[level]
         c = c._replace(path_mode=path_mode, factor_mode=factor_mode,
                        spec="predicted by the model" if path_mode == "none" else c.spec)
     path, spec, factors = c.path, c.spec, c.factors
