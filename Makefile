@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-all install bench clean
+.PHONY: demo test test-all install bench clean test-studio
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -25,6 +25,17 @@ test: $(STAMP)
 
 test-all: test
 	$(BIN)/python -m pytest -m slow
+
+# keydance studio: its extra (FastAPI, uvicorn, Selenium) in the same venv, then its API tests and
+# the end-to-end test in Debian's chromium + chromium-driver (skipped where those are missing).
+STUDIO_STAMP := $(VENV)/.installed-studio
+
+$(STUDIO_STAMP): $(STAMP) pyproject.toml
+	$(BIN)/pip install -q -e '.[test,studio]'
+	touch $@
+
+test-studio: $(STUDIO_STAMP)
+	$(BIN)/python -m pytest tests/test_studio.py tests/test_studio_browser.py
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_convert.py

@@ -38,8 +38,8 @@ class KEYDANCE_AP_preferences(bpy.types.AddonPreferences):
 
     models_folder: StringProperty(
         name="Models folder", subtype='DIR_PATH', default="",
-        description="The shipped models, for an empty Checkpoint (empty: checkpoints/ of the keydance checkout "
-                    "the executable is in)")
+        description="The shipped models, for an empty Checkpoint (empty: the folder the keydance executable "
+                    "names, keydance models, wherever keydance is installed)")
 
     def draw(self, context):
         self.layout.prop(self, "executable")
@@ -49,9 +49,21 @@ class KEYDANCE_AP_preferences(bpy.types.AddonPreferences):
 class KeydanceSettings(bpy.types.PropertyGroup):
     checkpoint: StringProperty(name="Checkpoint", subtype='FILE_PATH',
                                description="keydance checkpoint (.pt); empty: the best shipped model for the armature")
+    path: EnumProperty(
+        name="Root path",
+        description="Who decides where the root travels between your keys",
+        items=[
+            ('predict', "keydance predicts the path",
+             "The model chooses the root's path between your keyed root positions (keydance synthesize without "
+             "--trajectory). A model that cannot predict it (the panel says so) follows your root keys instead"),
+            ('follow', "Follow my root keys",
+             "The root's path through your keyed root positions, as Trajectory shapes it (keydance --trajectory)"),
+        ],
+        default='predict',
+    )
     trajectory: EnumProperty(
         name="Trajectory",
-        description="Root path between the keys (keydance --trajectory)",
+        description="With Follow my root keys: the root's path between the keys (keydance --trajectory)",
         items=[
             ('clip', "Armature's root keys", "The root's own path as Blender interpolates its keys"),
             ('spline', "Spline", "A smooth path through the keyed roots"),
@@ -65,11 +77,16 @@ class KeydanceSettings(bpy.types.PropertyGroup):
                               "(> 0 turns left, < 0 right)", default=150.0)
     jump_height: FloatProperty(name="Jump height (cm)", description="keydance --trajectory spline+jump:HEIGHT",
                                default=30.0, min=0.0)
-    velocity_scale: FloatProperty(name="Velocity scale", description="keydance --velocity-scale",
-                                  default=1.0, min=0.05, soft_max=3.0)
+    velocity_scale: FloatProperty(name="Velocity scale", description="Multiplies every body part's speed "
+                                  "(keydance --velocity-scale; 1.0: not sent)", default=1.0, min=0.05, soft_max=3.0)
     part_scales: FloatVectorProperty(
-        name="Part scales", size=len(_fill.PARTS), default=(1.0,) * len(_fill.PARTS), min=0.05, soft_max=3.0,
-        description="Velocity multipliers of " + ", ".join(_fill.PARTS) + " (keydance --part-scale)")
+        name="Speed per body part", size=len(_fill.PARTS), default=(1.0,) * len(_fill.PARTS), min=0.05,
+        soft_max=3.0,
+        description="A speed multiplier for each of " + ", ".join(_fill.PARTS) + " (keydance --part-scale). "
+                    "All at 1.0: no speed is sent, so the model chooses each part's speed (keydance predicts the "
+                    "path) or keeps the speeds of your keys as Blender interpolates them (follow my root keys). "
+                    "Off 1.0 with a predicted path: each part moves at the training data's typical speed times "
+                    "its slider")
     bone_map: StringProperty(name="Bone map", subtype='FILE_PATH',
                              description='TOML of checkpoint joint = "armature bone" pairs, for an armature '
                              "whose bones are named otherwise (empty: the names as they are)")
@@ -94,7 +111,7 @@ class KEYDANCE_OT_fill(bpy.types.Operator):
 
     def execute(self, context):
         s = context.scene.keydance
-        req = _fill.Request(executable=preferences(context).executable, checkpoint=s.checkpoint,
+        req = _fill.Request(executable=preferences(context).executable, checkpoint=s.checkpoint, path=s.path,
                             trajectory=s.trajectory, arc_radius=s.arc_radius, jump_height=s.jump_height,
                             velocity_scale=s.velocity_scale, part_scales=dict(zip(_fill.PARTS, s.part_scales)),
                             foot_lock=s.foot_lock, variants=s.variants, scale_to_cm=s.scale_to_cm,
@@ -108,7 +125,11 @@ class KEYDANCE_OT_fill(bpy.types.Operator):
             return {'CANCELLED'}
         finally:
             wm.progress_end()
-        self.report({'INFO'}, f"keydance filled {', '.join(written)} with {os.path.basename(req.checkpoint)}")
+        name = os.path.basename(req.checkpoint)
+        how = ("the path predicted by the model" if req.predicted
+               else f"{name} cannot predict the path: it followed your root keys" if s.path == 'predict'
+               else "the path through your root keys")
+        self.report({'INFO'}, f"keydance filled {', '.join(written)} with {name} ({how})")
         return {'FINISHED'}
 
 
@@ -132,13 +153,15 @@ class KEYDANCE_PT_panel(bpy.types.Panel):
         layout.prop(s, "bone_map")
         if obj is not None and obj.type == 'ARMATURE':
             _panel.draw_rig(layout, context, obj, s, preferences(context))
-        layout.prop(s, "trajectory")
-        if s.trajectory == 'arc':
-            layout.prop(s, "arc_radius")
-        elif s.trajectory == 'jump':
-            layout.prop(s, "jump_height")
+        layout.column(heading="Root path").prop(s, "path", expand=True)  # one option a line
+        if s.path == 'follow':
+            layout.prop(s, "trajectory")
+            if s.trajectory == 'arc':
+                layout.prop(s, "arc_radius")
+            elif s.trajectory == 'jump':
+                layout.prop(s, "jump_height")
         layout.prop(s, "velocity_scale")
-        col = layout.column(align=True, heading="Part scales")
+        col = layout.column(align=True, heading="Speed per body part")
         for i, part in enumerate(_fill.PARTS):
             col.prop(s, "part_scales", index=i, text=part.replace("_", " "))
         for name in ("foot_lock", "variants", "scale_to_cm"):

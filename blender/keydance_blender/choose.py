@@ -1,5 +1,6 @@
 """Which model fills an armature, and by which route: the panel's checkpoint, or (left empty) the
-best-scoring shipped model that can drive the armature (``models.candidates``)."""
+best-scoring shipped model that can drive the armature (``models.candidates``), and whether that
+model predicts the root path itself (keydance's ``keys`` level, ``keydance models``)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import bpy
 from . import models
 from .bonemap import FillError, parse_bone_map
 from .humanoid import JOINTS, BoneMapping, map_bones
+from .keys import keyed_frames
 from .markers import SKELETONS
 from .retarget import armature_mapping
 
@@ -23,6 +25,7 @@ class Route:
     mapping: BoneMapping | None  # the body's bones for the positions route; None: the direct route
     renamed: dict[str, str]  # the bone map's {bone: joint}
     skeleton: str = ""  # the model's skeleton (``markers.SKELETONS``), for the positions route
+    predicts_path: bool = False  # the model serves keydance's ``keys`` level: it can choose the root's path
 
 
 def load_bone_map(path: str, obj, joints=None) -> dict[str, str]:
@@ -70,47 +73,78 @@ def _humanoid(obj, renamed: dict[str, str]) -> tuple[BoneMapping | None, str]:
 def key_gap(obj, scene, bones=None) -> float:
     """The median number of frames between the armature's keyed frames (of ``bones``, default
     any; 60 with fewer than two)."""
-    from .fill import keyed_frames
-
     frames = keyed_frames(obj, scene, bones)
     gaps = sorted(b - a for a, b in zip(frames, frames[1:]))
     return float(gaps[len(gaps) // 2]) if gaps else 60.0
 
 
-def auto_choice(obj, folder: str, renamed: dict[str, str]) -> tuple[models.Choice | None, BoneMapping | None, str]:
-    """The best shipped model in ``folder`` for the armature at its keys' spacing, its body
-    mapping (positions route) and, when there is no model, why."""
+def auto_choice(obj, folder, renamed: dict[str, str]) -> tuple[models.Choice | None, BoneMapping | None, str]:
+    """The best shipped model for the armature at its keys' spacing, its body mapping (positions
+    route) and, when there is no model, why. ``folder``: a folder of the shipped models, or
+    keydance's listing of them (``models.Listing``, from ``models.shipped``)."""
+    if isinstance(folder, models.Listing) and folder.error:
+        return None, None, folder.error
     mapping, why = _humanoid(obj, renamed)
     bones = [renamed.get(b.name, b.name) for b in obj.data.bones]
     body = None if mapping is None else [*mapping.joints.values(), *mapping.spine]
-    found = models.candidates(folder, bones, mapping is not None, key_gap(obj, bpy.context.scene, body))
+    found = models.candidates(folder if isinstance(folder, str) else folder.models, bones, mapping is not None,
+                              key_gap(obj, bpy.context.scene, body))
     if not found:
-        if not os.path.isdir(folder):
+        where = folder if isinstance(folder, str) else folder.folder or "the models keydance lists"
+        if isinstance(folder, str) and not os.path.isdir(folder):
             return None, None, f"no models folder at {folder or '(empty)'} (add-on preferences)"
-        return None, None, why or f"no shipped model in {folder} can drive '{obj.name}'"
+        return None, None, why or f"no shipped model in {where} can drive '{obj.name}'"
     return found[0], mapping if found[0].route == "positions" else None, ""
 
 
+def shipped_listing(executable: str, folder: str = "", wait: bool = True) -> models.Listing | None:
+    """keydance's listing of the shipped models (``models.shipped``): those of the Models folder
+    preference if set, else of the folder the executable names. A folder set in the preferences
+    but an older keydance without ``keydance models``: the folder's files by their names."""
+    folder = bpy.path.abspath(folder) if folder else ""
+    found = models.shipped(executable, folder, wait=wait, retry=wait)
+    if found is not None and found.error and folder:
+        return models.Listing(folder, [{"name": n, "path": os.path.join(folder, n), "skeleton": k}
+                                       for n, k in models.SHIPPED.items() if os.path.isfile(os.path.join(folder, n))])
+    return found
+
+
+def predicts_path(executable: str, checkpoint: str, wait: bool = True) -> bool | None:
+    """Whether a checkpoint serves keydance's ``keys`` level (``keydance models --json CK``): False
+    where keydance cannot say (an older keydance, an unreadable file: the fill follows the root
+    keys and keydance itself reports a bad file); None while it is answering (``wait=False``)."""
+    found = models.query(executable, [checkpoint], wait=wait, retry=wait)
+    if found is None:
+        return None
+    m = found.model(checkpoint) or (found.models[0] if len(found.models) == 1 else None)
+    return bool(m and m.get("predicts_path"))
+
+
 def route(obj, req) -> Route:
-    """The route of a fill request (``fill.Request``); FillError before anything is changed."""
+    """The route of a fill request (``fill.Request``); FillError before anything is changed.
+    Whether the model predicts the path is asked of keydance only for a request that wants it
+    (``req.path == "predict"``)."""
     if not req.checkpoint:
-        folder = bpy.path.abspath(req.models_folder) if req.models_folder else models.default_folder(req.executable)
         renamed = load_bone_map(req.bone_map, obj)
-        choice, mapping, why = auto_choice(obj, folder, renamed)
+        choice, mapping, why = auto_choice(obj, shipped_listing(req.executable, req.models_folder), renamed)
         if choice is None:
             raise FillError(why)
-        return Route(choice.checkpoint, mapping, renamed, choice.skeleton)
+        serves = choice.predicts_path  # None: a folder's files by name, not keydance's listing
+        if serves is None:
+            serves = req.path == "predict" and predicts_path(req.executable, choice.checkpoint)
+        return Route(choice.checkpoint, mapping, renamed, choice.skeleton, bool(serves))
     checkpoint = bpy.path.abspath(req.checkpoint)
     if not os.path.isfile(checkpoint):
         raise FillError(f"checkpoint not found: {checkpoint}")
     joints = checkpoint_joints(req.executable, checkpoint)
+    serves = req.path == "predict" and predicts_path(req.executable, checkpoint)
     raw = load_bone_map(req.bone_map, obj)
     names = [raw.get(b.name, b.name) for b in obj.data.bones]
     skeleton = next((n for n, k in SKELETONS.items() if joints is not None and set(joints) == set(k.joints)), None)
     if skeleton is not None and models.armature_kind(names) not in (skeleton, "melody") and _named_humanoid(obj, raw):
         renamed = load_bone_map(req.bone_map, obj, JOINTS)
-        return Route(checkpoint, armature_mapping(obj, renamed), renamed, skeleton)
-    return Route(checkpoint, None, load_bone_map(req.bone_map, obj, joints if req.bone_map else None))
+        return Route(checkpoint, armature_mapping(obj, renamed), renamed, skeleton, serves)
+    return Route(checkpoint, None, load_bone_map(req.bone_map, obj, joints if req.bone_map else None), "", serves)
 
 
 def _named_humanoid(obj, renamed: dict[str, str]) -> bool:

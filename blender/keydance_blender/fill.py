@@ -9,6 +9,12 @@ Axes: Blender's BVH exporter writes armature space as it is (Z up), and has no a
 reads BVH as Y up (the importer's default: forward -Z, up Y). The armature is therefore exported
 from a temporary copy whose rest pose is turned by the inverse of the importer's axis conversion,
 so the file is Y up; the result is imported with the default axes, which turns it back.
+
+Root path: with "keydance predicts the path" (``Request.path``) and a model that serves keydance's
+``keys`` level, each key goes to keydance in a file of its own (``split_bvh``, ``split_points``)
+and no --trajectory, so the model chooses the path between the keys; otherwise one file of the
+whole keyed range and the panel's --trajectory (``synthesize_command``). Every key of a fill goes
+in one ``keydance synthesize`` call either way.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from bpy_extras.io_utils import axis_conversion
 from . import choose, retarget
 from .bonemap import FillError
 from .choose import checkpoint_joints, load_bone_map  # noqa: F401 - the add-on's API
+from .keys import action_fcurves, keyed_frames  # noqa: F401 - the add-on's API
 
 MIN_LENGTH, MAX_LENGTH = 5, 400  # keydance's limits per segment
 PARTS = ("trunk", "left_arm", "right_arm", "left_leg", "right_leg")  # keydance's body parts
@@ -38,7 +45,8 @@ class Request:
 
     executable: str
     checkpoint: str
-    trajectory: str = "clip"  # clip, spline, line, arc, jump
+    path: str = "predict"  # predict: the model chooses the root's path (where it can); follow: the root keys
+    trajectory: str = "clip"  # with path follow: clip, spline, line, arc, jump
     arc_radius: float = 150.0  # cm, for trajectory arc (> 0 turns left)
     jump_height: float = 30.0  # cm, for trajectory jump (a jump over each segment's middle)
     velocity_scale: float = 1.0
@@ -47,7 +55,8 @@ class Request:
     variants: int = 1
     scale_to_cm: float = 1.0  # Blender units times this = cm
     bone_map: str = ""  # TOML of checkpoint joint = "armature bone" pairs, or empty
-    models_folder: str = ""  # the shipped models, for an empty checkpoint (default: beside the executable)
+    models_folder: str = ""  # the shipped models, for an empty checkpoint (default: where keydance says)
+    predicted: bool = False  # set by the fill: the model chose the root's path (path predict and a model that can)
 
     def trajectory_spec(self) -> str:
         """keydance's --trajectory for the panel's choice."""
@@ -74,29 +83,6 @@ def find_executable(preference: str) -> str:
         raise FillError("keydance executable not found: the add-on preference is empty and there is "
                         f"no 'keydance' on PATH ({os.environ.get('PATH', '')})")
     return found
-
-
-def action_fcurves(obj) -> list:
-    """The F-curves of the object's action (Blender 4.4+ slotted actions, or the older list)."""
-    ad = obj.animation_data
-    if ad is None or ad.action is None:
-        return []
-    action = ad.action
-    if hasattr(action, "fcurves") and not hasattr(action, "layers"):
-        return list(action.fcurves)
-    from bpy_extras import anim_utils
-
-    bag = anim_utils.action_get_channelbag_for_slot(action, ad.action_slot)
-    return list(bag.fcurves) if bag is not None else []
-
-
-def keyed_frames(obj, scene, bones=None) -> list[int]:
-    """Frames (scene frame numbers) that carry a key on any F-curve of the object (of ``bones``,
-    default any), in the scene range."""
-    paths = None if bones is None else tuple(f'pose.bones["{bpy.utils.escape_identifier(b)}"]' for b in bones)
-    frames = {round(kp.co.x) for fc in action_fcurves(obj) if paths is None or fc.data_path.startswith(paths)
-              for kp in fc.keyframe_points}
-    return sorted(f for f in frames if scene.frame_start <= f <= scene.frame_end)
 
 
 def check_request(obj, scene, bones=None) -> list[int]:
@@ -154,20 +140,33 @@ def export_y_up(context, obj, path: str, frame_start: int, frame_end: int, scale
         bpy.data.armatures.remove(data)
 
 
-def run_keydance(req: Request, bvh: str, frames: list[int], out: str) -> None:
-    """keydance synthesize on the exported file; its one-line error becomes FillError as it is."""
-    first = frames[0]
+def synthesize_command(req: Request, keyframes: list[str], lengths: list[int], out: str,
+                       predict: bool = False) -> list[str]:
+    """The ``keydance synthesize`` command line of a fill: every key of the fill in one request
+    (``keyframes``: CLIP@FRAME each, ``lengths`` between them). ``predict``: no --trajectory, so
+    a model that serves keydance's ``keys`` level chooses the root's path itself (the keyframes
+    then come from one file each, so keydance reads no path from between them); else the
+    panel's trajectory through the root keys. The speeds: --velocity-scale and --part-scale
+    only where a slider is off 1.0 (all at 1.0, the model chooses the speeds when it predicts
+    the path, and the keys' own as Blender interpolates them when it follows them)."""
     cmd = [req.executable, "synthesize", "--checkpoint", bpy.path.abspath(req.checkpoint),
-           "--keyframes", *[f"{bvh}@{f - first}" for f in frames],
-           "--lengths", *[str(b - a) for a, b in itertools.pairwise(frames)],
-           "--trajectory", req.trajectory_spec(), "--velocity-scale", repr(float(req.velocity_scale)),
-           "--out", out]
+           "--keyframes", *keyframes, "--lengths", *map(str, lengths)]
+    if not predict:
+        cmd += ["--trajectory", req.trajectory_spec()]
+    if float(req.velocity_scale) != 1.0:
+        cmd += ["--velocity-scale", repr(float(req.velocity_scale))]
     if req.part_scale_spec():
         cmd += ["--part-scale", req.part_scale_spec()]
     if req.foot_lock:
         cmd.append("--foot-lock")
     if req.variants > 1:
         cmd += ["--variants", str(req.variants)]
+    return cmd + ["--out", out]
+
+
+def run_keydance(req: Request, keyframes: list[str], lengths: list[int], out: str, predict: bool = False) -> None:
+    """keydance synthesize (``synthesize_command``); its one-line error becomes FillError as it is."""
+    cmd = synthesize_command(req, keyframes, lengths, out, predict)
     try:
         done = subprocess.run(cmd, check=False, capture_output=True, text=True)
     except OSError as e:
@@ -178,6 +177,56 @@ def run_keydance(req: Request, bvh: str, frames: list[int], out: str) -> None:
         if "missing joint" in message:
             message += " (bones named otherwise: set a bone map in the keydance panel)"
         raise FillError(message)
+
+
+def lengths_of(frames: list[int]) -> list[int]:
+    return [b - a for a, b in itertools.pairwise(frames)]
+
+
+def clip_keys(path: str, frames: list[int]) -> list[str]:
+    """The keyframes of one exported clip of frames[0]..frames[-1]: CLIP@FRAME each."""
+    return [f"{path}@{f - frames[0]}" for f in frames]
+
+
+def _key_rows(frames: list[int]) -> list[list[int]]:
+    """Each key's rows of a clip of frames[0]..frames[-1]: the key alone for the first, the frame
+    before and the key for the others (so each keeps the velocity it has in the animation)."""
+    return [[f - frames[0]] if i == 0 else [f - frames[0] - 1, f - frames[0]] for i, f in enumerate(frames)]
+
+
+def split_bvh(path: str, frames: list[int]) -> list[str]:
+    """The exported BVH of frames[0]..frames[-1] as one file per key (``_key_rows``) beside it
+    (``<stem>-k<i>.bvh``, same hierarchy): the keyframes CLIP@FRAME of a request whose keys come
+    from different clips, so keydance takes no root path or speeds from between them."""
+    with open(path, encoding="utf-8") as fh:
+        lines = fh.read().split("\n")
+    m = next(i for i, ln in enumerate(lines) if ln.strip() == "MOTION")
+    rows = [ln for ln in lines[m + 3:] if ln.strip()]
+    stem, ext = os.path.splitext(path)
+    out = []
+    for i, take in enumerate(_key_rows(frames)):
+        name = f"{stem}-k{i}{ext}"
+        with open(name, "w", encoding="utf-8") as fh:
+            fh.write("\n".join([*lines[:m + 1], f"Frames: {len(take)}", lines[m + 2], *(rows[r] for r in take)])
+                     + "\n")
+        out.append(f"{name}@{len(take) - 1}")
+    return out
+
+
+def split_points(path: str, frames: list[int]) -> list[str]:
+    """``split_bvh`` for keydance's .npz of positions (the positions route)."""
+    import numpy as np
+
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    stem, ext = os.path.splitext(path)
+    out = []
+    for i, take in enumerate(_key_rows(frames)):
+        name = f"{stem}-k{i}{ext}"
+        with open(name, "wb") as fh:
+            np.savez(fh, **{**data, "positions": data["positions"][take]})
+        out.append(f"{name}@{len(take) - 1}")
+    return out
 
 
 def variant_paths(out: str, k: int) -> list[str]:
@@ -313,8 +362,9 @@ def _direct_poses(context, obj, req: Request, frames: list[int], renamed: dict, 
     bvh, out = os.path.join(tmp, "keys.bvh"), os.path.join(tmp, "out.bvh")
     export_y_up(context, obj, bvh, frames[0], frames[-1], req.scale_to_cm)
     rename_bvh_joints(bvh, renamed)
+    keys = split_bvh(bvh, frames) if req.predicted else clip_keys(bvh, frames)
     step(5)
-    run_keydance(req, bvh, frames, out)
+    run_keydance(req, keys, lengths_of(frames), out, req.predicted)
     step(50)
     poses = [import_poses(context, p, obj, frames[0], frames[-1], req.scale_to_cm, renamed)
              for p in variant_paths(out, req.variants)]
@@ -328,6 +378,7 @@ def generate(context, obj, req: Request, frames: list[int], step) -> tuple:
     between the body's is not a key of the body)."""
     route = choose.route(obj, req)
     req.checkpoint = route.checkpoint
+    req.predicted = req.path == "predict" and route.predicts_path
     with tempfile.TemporaryDirectory(prefix="keydance-") as tmp:
         if route.mapping is None:
             return _direct_poses(context, obj, req, frames, route.renamed, tmp, step), None, set(), frames
@@ -335,7 +386,8 @@ def generate(context, obj, req: Request, frames: list[int], step) -> tuple:
         frames = check_request(obj, context.scene, bones)
 
         def run(keys, key_frames, out):
-            run_keydance(req, keys, key_frames, out)
+            args = split_points(keys, key_frames) if req.predicted else clip_keys(keys, key_frames)
+            run_keydance(req, args, lengths_of(key_frames), out, req.predicted)
         poses = retarget.generate(context, obj, route.mapping, tmp, frames, run, y_up_matrix(), req.variants, step,
                                   route.skeleton)
     hips = obj.pose.bones[route.mapping.joints["Hips"]]

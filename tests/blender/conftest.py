@@ -19,3 +19,39 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if HERE in Path(item.fspath).resolve().parents:
             item.add_marker(skip)
+
+
+REPO = HERE.parents[1]
+PLAIN = REPO / "checkpoints" / "melody-per-frame-controls.pt"
+# The plain melody Transformer widened to take every control optionally (as tests/test_controls.py's
+# controls_ck), so that it serves keydance's `keys` level: it predicts the root's path. Its new
+# weights are small seeded values (quality is not what the tests measure). Run by the project's
+# Python, which has torch; Blender's has not.
+WIDEN = """
+import sys, torch
+from keydance.checkpoint import load_checkpoint, save_checkpoint
+from keydance.model.transformer import build_transformer_config, widen_plain_weights
+ck = load_checkpoint(sys.argv[1])
+cfg = build_transformer_config("cpu", sys.argv[2])
+state = widen_plain_weights(ck, cfg)
+g = torch.Generator().manual_seed(0)
+w = state["frame_in.weight"]
+w[:, -6:] = torch.randn(w.shape[0], 6, generator=g) * 0.05
+state["head.weight"][-3:] = torch.randn(3, state["head.weight"].shape[1], generator=g) * 0.05
+save_checkpoint({**ck, "model": state, "config": cfg.to_dict()}, sys.argv[3])
+"""
+
+
+@pytest.fixture(scope="session")
+def controls_ck(tmp_path_factory) -> Path:
+    """A melody checkpoint that predicts the root's path (serves the `keys` level)."""
+    import subprocess
+
+    python = REPO / ".venv" / "bin" / "python"
+    if not (python.is_file() and PLAIN.is_file()):
+        pytest.skip("needs the project venv (make install) and checkpoints/melody-per-frame-controls.pt")
+    out = tmp_path_factory.mktemp("controls") / "controls.pt"
+    done = subprocess.run([str(python), "-c", WIDEN, str(PLAIN), str(REPO / "configs" / "controls" / "c1.json"),
+                           str(out)], check=False, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return out

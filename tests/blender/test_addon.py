@@ -81,6 +81,7 @@ def _snapshot(obj):
 def _settings(checkpoint=CYPRUS_CK):
     s = bpy.context.scene.keydance
     s.checkpoint = str(checkpoint)
+    s.path = 'follow'  # the CLI references below give --trajectory clip
     s.trajectory = 'clip'
     s.velocity_scale = 1.0
     s.foot_lock = False

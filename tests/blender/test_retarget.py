@@ -42,7 +42,7 @@ def addon():
 
 def _settings():
     s = bpy.context.scene.keydance
-    s.checkpoint, s.bone_map, s.trajectory, s.variants = "", "", 'clip', 1
+    s.checkpoint, s.bone_map, s.path, s.trajectory, s.variants = "", "", 'follow', 'clip', 1
     s.velocity_scale, s.part_scales, s.foot_lock = 1.0, (1.0,) * 5, False
     return s
 
