@@ -107,6 +107,7 @@ LAYERS = [
     ["keydance.training"],  # the CLI's train command imports it when it runs
     ["keydance.render"],
     ["keydance.demo"],
+    ["keydance.studio"],  # the web page: a server over synthesis, started by the CLI's studio command
     ["keydance.cli"],
     ["keydance", "keydance.__main__"],
 ]

@@ -77,9 +77,8 @@ def _read_requests(path: Path) -> list[dict]:
 
 
 def _inbetween(args) -> None:
-    import numpy as np
 
-    from keydance.errors import atomic_write, check_output_path
+    from keydance.errors import check_output_path
     from keydance.evaluate.protocol import predict_fn_for
     from keydance.io import load_motion
 
@@ -122,6 +121,17 @@ def _inbetween(args) -> None:
             groups.setdefault((clip, r["frames"][1] - r["frames"][0], r["controls"]), []).append(i)
         else:
             chains.append(i)
+    _write_answers(out, reqs, motions, fns, groups, chains, args)
+
+
+def _write_answers(out: Path, reqs: list[dict], motions: dict, fns: dict, groups: dict, chains: list[int],
+                   args) -> None:
+    """Fill every request (pairs batched by clip, length and level; chains one by one) and
+    write the answers file atomically."""
+    import numpy as np
+
+    from keydance.errors import atomic_write
+
     arrays = {}
     for (clip, N, level), ids in groups.items():
         motion = motions[clip]

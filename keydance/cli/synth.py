@@ -115,14 +115,12 @@ def register(sub) -> None:
     s.add_argument("--lengths", nargs="+", required=True, type=int, metavar="N",  # checked per segment, named
                    help=LENGTH.help("frames between consecutive keyframes, each"))
     s.add_argument("--trajectory", metavar="SPEC",
-                   help="clip (default with one clip), spline, line, arc:RADIUS_CM, "
-                        "jump:HEIGHT_CM[:FRAMES], squat:DEPTH_CM[:FRAMES], BASE+jump:H, or a CSV of frame,x,y,z; "
-                        "without it and with keys from several clips, a model trained with every control "
-                        "optional predicts the path (else spline)")
+                   help="clip (default with one clip), spline, line, arc:RADIUS_CM, jump:HEIGHT_CM[:FRAMES], "
+                        "squat:DEPTH_CM[:FRAMES], BASE+jump:H, or a CSV of frame,x,y,z; without it, keys from "
+                        "several clips: the path predicted where the model can (else spline)")
     s.add_argument("--controls", choices=("recorded", "speeds", "sketch", "keys"), metavar="LEVEL",
-                   help="how the path and factors given are read: recorded (every frame), speeds (the path, "
-                        "each part's mean speed per segment), sketch (the path roughly, the means), keys "
-                        "(neither: the model chooses); default: from what is given")
+                   help="how the controls given are read: recorded (every frame), speeds (the path, a mean "
+                        "speed per part and segment), sketch (the path roughly, the means), keys (neither)")
     s.add_argument("--velocity-scale", type=VELOCITY_SCALE.arg, default=1.0, metavar="S",
                    help=VELOCITY_SCALE.help("multiply every velocity factor"))
     s.add_argument("--part-scale", metavar="PART=S,...",

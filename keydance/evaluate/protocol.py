@@ -330,24 +330,7 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
     if split not in SPLITS:
         raise KeydanceError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
     rows, skeleton, kept = _checkpoint_rows(checkpoints, follow, split, controls)
-    if "matching" in methods:
-        if not checkpoints:
-            raise KeydanceError("--methods matching needs --checkpoint (its training clips are the database)")
-        from keydance.baselines.matching import MotionMatching
-        from keydance.checkpoint import load_checkpoint
-
-        mm = MotionMatching.from_checkpoint(load_checkpoint(checkpoints[0]), [str(d) for d in data],
-                                            **({} if matching_k is None else {"k": matching_k}))
-        rows = {f"Motion matching{level_suffix(lv, controls)}": mm.predict_fn(lv) for lv in controls} | rows
-    for name, label in (("interpolation+follow", "Interpolation + follow"), ("interpolation", "Interpolation")):
-        if name in methods:
-            if name == "interpolation":
-                from keydance.baselines.interpolation import predict_at
-
-                base = {f"{label}{level_suffix(lv, controls)}": predict_at(lv) for lv in controls}
-            else:
-                base = {label: predict_fn_for(name)[0]}
-            rows = base | rows
+    rows = _baseline_rows(methods, checkpoints, data, controls, matching_k) | rows
     if not rows:
         raise KeydanceError("nothing to evaluate: give --checkpoint and/or --methods interpolation")
     from keydance.data.cache import find_clips
@@ -361,6 +344,28 @@ def evaluate_checkpoints(data: Sequence[str | os.PathLike], checkpoints: Sequenc
     protocol = {"lengths": list(lengths), "stride": stride, "split": split, "group_by": group_by,
                 "controls": list(controls)}
     return _score_files(files, rows, lengths, stride, protocol, group_by, skeleton=skeleton)
+
+
+def _baseline_rows(methods: Sequence[str], checkpoints, data, controls: Sequence[str],
+                   matching_k: int | None) -> dict[str, PredictFn]:
+    """The rows of the baselines ``methods`` names, interpolation first, at every level."""
+    rows: dict[str, PredictFn] = {}
+    if "interpolation" in methods:
+        from keydance.baselines.interpolation import predict_at
+
+        rows |= {f"Interpolation{level_suffix(lv, controls)}": predict_at(lv) for lv in controls}
+    if "interpolation+follow" in methods:
+        rows["Interpolation + follow"] = predict_fn_for("interpolation+follow")[0]
+    if "matching" in methods:
+        if not checkpoints:
+            raise KeydanceError("--methods matching needs --checkpoint (its training clips are the database)")
+        from keydance.baselines.matching import MotionMatching
+        from keydance.checkpoint import load_checkpoint
+
+        mm = MotionMatching.from_checkpoint(load_checkpoint(checkpoints[0]), [str(d) for d in data],
+                                            **({} if matching_k is None else {"k": matching_k}))
+        rows |= {f"Motion matching{level_suffix(lv, controls)}": mm.predict_fn(lv) for lv in controls}
+    return rows
 
 
 def check_protocol(lengths: Sequence[int], stride: int) -> None:

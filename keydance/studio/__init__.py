@@ -4,8 +4,12 @@
 
 - ``keydance.studio.project``: the edit as data (keys on a timeline, each segment's controls,
   the checkpoint, the variants), the JSON project file's schema and its checks;
-- ``keydance.studio.engine``: clips, checkpoints and the segment cache; turns a project into
-  one ``keydance.synthesize`` call per changed segment and stitches the dance;
+- ``keydance.studio.engine``: the segment cache; turns a project into one
+  ``keydance.synthesize`` call per changed segment and stitches the dance, from
+  ``keydance.studio.clips`` (clips and uploads, reads kept under the folders named on the command
+  line), ``keydance.studio.checkpoints``, ``keydance.studio.paths`` (mirrored poses, the "keys"
+  and drawn paths), ``keydance.studio.segment`` (one segment's call) and
+  ``keydance.studio.dance`` (the stitched dance, its JSON and its export);
 - ``keydance.studio.server``: the FastAPI application (JSON endpoints, jobs with progress,
   uploads, exports, the page in ``static/``).
 

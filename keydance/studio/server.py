@@ -12,6 +12,7 @@ responsive; a page's newer edit cancels its older jobs between segments.
 from __future__ import annotations
 
 import json
+from importlib.metadata import PackageNotFoundError, version
 import logging
 import threading
 import time
@@ -29,9 +30,11 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from keydance import __version__
 from keydance.errors import KeydanceError
-from keydance.studio.engine import DEFAULT_MAX_UPLOAD, Cancelled, Checkpoints, Clips, Engine, StudioError
+from keydance.studio.checkpoints import Checkpoints
+from keydance.studio.clips import DEFAULT_MAX_UPLOAD, Clips
+from keydance.studio.engine import Engine
+from keydance.studio.errors import Cancelled, StudioError
 from keydance.studio.project import MAX_VARIANTS, Project, parse_project, validation_line
 
 log = logging.getLogger(__name__)
@@ -41,6 +44,14 @@ MAX_BODY = 4 * 1024 * 1024
 #: Jobs remembered for polling (oldest dropped first), and how long a generate call may wait.
 MAX_JOBS = 64
 MAX_WAIT_S = 120.0
+
+
+def _package_version() -> str:
+    """The installed keydance's version (the package's own __init__ is the layer above)."""
+    try:
+        return version("keydance")
+    except PackageNotFoundError:
+        return "unknown"
 
 
 def _line(text: str) -> str:
@@ -234,11 +245,23 @@ def create_app(clips=(), checkpoints=(), max_upload: int = DEFAULT_MAX_UPLOAD,
         yield
         jobs.close()
 
-    app = FastAPI(title="keydance studio", version=__version__, lifespan=lifespan,
+    app = FastAPI(title="keydance studio", version=_package_version(), lifespan=lifespan,
                   description="Pick key poses, set the controls of each segment and watch the dance. "
                               "Every error is one line of JSON: {\"error\": \"...\"}.")
     app.state.engine = engine
     app.state.jobs = jobs
+    _add_error_handlers(app)
+    _add_page_and_info(app, engine)
+    _add_clip_routes(app, engine)
+    _add_generate_routes(app, engine, jobs)
+    _add_project_routes(app, engine)
+    app.add_middleware(LimitBody, limit=MAX_BODY, upload_limit=max_upload + 256 * 1024)
+    app.add_middleware(CheckOrigin, allowed_hosts=allowed_hosts)
+    return app
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """Every error answered as one line of JSON, ``{"error": "..."}``, never a traceback."""
 
     @app.exception_handler(KeydanceError)
     async def _keydance_error(request: Request, err: KeydanceError):
@@ -257,6 +280,9 @@ def create_app(clips=(), checkpoints=(), max_upload: int = DEFAULT_MAX_UPLOAD,
         log.exception("studio request failed")
         return error(500, f"internal error ({type(err).__name__})")
 
+
+def _add_page_and_info(app: FastAPI, engine: Engine) -> None:
+    """The page and its files (``static/``), the studio's info, a checkpoint's description."""
     static = resources.files("keydance.studio").joinpath("static")
     app.mount("/static", StaticFiles(directory=str(static)), name="static")
 
@@ -269,7 +295,7 @@ def create_app(clips=(), checkpoints=(), max_upload: int = DEFAULT_MAX_UPLOAD,
         from keydance.skeleton import PART_NAMES
         from keydance.studio import project as p
 
-        return {"version": __version__, "checkpoints": list(engine.checkpoints.entries),
+        return {"version": _package_version(), "checkpoints": list(engine.checkpoints.entries),
                 "default_checkpoint": engine.checkpoints.default, "parts": list(PART_NAMES),
                 "roots": list(engine.clips.roots),
                 "limits": {"max_upload_bytes": engine.clips.max_upload, "max_keys": p.MAX_KEYS,
@@ -279,6 +305,10 @@ def create_app(clips=(), checkpoints=(), max_upload: int = DEFAULT_MAX_UPLOAD,
     @app.get("/api/checkpoints/{name}", summary="A checkpoint's skeleton and what it serves (loads it)")
     def checkpoint(name: str):
         return engine.checkpoints.describe(name)
+
+
+def _add_clip_routes(app: FastAPI, engine: Engine) -> None:
+    """The clip list, uploads, and a clip's frames."""
 
     @app.get("/api/clips", summary="The clips: those named on the command line (read on first use) and uploads")
     def clip_list():
@@ -299,6 +329,10 @@ def create_app(clips=(), checkpoints=(), max_upload: int = DEFAULT_MAX_UPLOAD,
     def clip(clip_id: str, checkpoint: str | None = Query(default=None, max_length=200)):
         payload = engine.clip_payload(clip_id, checkpoint or engine.checkpoints.default)
         return Response(json.dumps(payload, separators=(",", ":")), media_type="application/json")
+
+
+def _add_generate_routes(app: FastAPI, engine: Engine, jobs: Jobs) -> None:
+    """Generation jobs (started, polled) and the export of a project's dance."""
 
     @app.post("/api/generate", summary="Generate a project's dance: a job, its dance when done",
               description="Answers once the job is done or `wait` seconds have passed, with the job's state "
@@ -324,6 +358,10 @@ def create_app(clips=(), checkpoints=(), max_upload: int = DEFAULT_MAX_UPLOAD,
         media = {"bvh": "text/plain", "npz": "application/octet-stream", "json": "application/json"}[format]
         return Response(data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
+
+def _add_project_routes(app: FastAPI, engine: Engine) -> None:
+    """A project file checked (and normalised)."""
+
     @app.post("/api/project/validate", summary="Check a project file: the project, normalised, or one line why not",
               openapi_extra={"requestBody": {"content": {"application/json": {"schema": {"type": "object"}}},
                                              "required": True}})
@@ -342,10 +380,6 @@ def create_app(clips=(), checkpoints=(), max_upload: int = DEFAULT_MAX_UPLOAD,
             raise StudioError(f"unknown checkpoint {project.checkpoint[:80]!r}; this studio has "
                               f"{', '.join(engine.checkpoints.entries)}", 404)
         return project.model_dump()
-
-    app.add_middleware(LimitBody, limit=MAX_BODY, upload_limit=max_upload + 256 * 1024)
-    app.add_middleware(CheckOrigin, allowed_hosts=allowed_hosts)
-    return app
 
 
 async def _in_thread(fn, *args):

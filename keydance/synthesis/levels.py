@@ -18,20 +18,14 @@ those and the root path at ``speeds``, nothing at ``keys``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from keydance.errors import KeydanceError
+from keydance.model.controls import DEFAULT_LEVEL, FACTOR_MODES, LEVELS, PATH_MODES  # noqa: F401 - this module's API
 from keydance.skeleton import NUM_PARTS
-
-#: The forms of a root path control (index = the flag the network reads).
-PATH_MODES = ("none", "rough", "exact")
-#: The forms of a velocity-factor control.
-FACTOR_MODES = ("none", "segment", "curve")
-#: level -> (path form, factor form).
-LEVELS = {"recorded": ("exact", "curve"), "speeds": ("exact", "segment"),
-          "sketch": ("rough", "segment"), "keys": ("none", "none")}
-DEFAULT_LEVEL = "recorded"
+from keydance.synthesis import controls
 
 
 def check_level(level: str, source=None) -> str:
@@ -98,3 +92,59 @@ def check_serves(net, level: str, source=None) -> None:
     if not serves(net, level):
         raise KeydanceError(f"this checkpoint cannot serve control level {level!r}: it needs a root path "
                             f"and velocity factors (a model trained with model.controls serves every level)", source)
+
+
+class ResolvedControls(NamedTuple):
+    """A request's controls resolved in one pass: the arrays and the forms the network gets."""
+
+    path: np.ndarray  # (T, 3) cm, world: the root path (where path_mode is "none", a placeholder)
+    spec: str  # the trajectory as the summary names it
+    factors: np.ndarray  # (T, 5) cm/frame (where factor_mode is "none", the training median)
+    path_mode: str  # keydance.synthesis.levels.PATH_MODES
+    factor_mode: str  # keydance.synthesis.levels.FACTOR_MODES
+
+
+def resolve_request(keys, key_frames: np.ndarray, skel, key_facing: np.ndarray, trajectory: str | None,
+                    clip_path: np.ndarray | None, factors: np.ndarray, clip_factors: bool, factor_options: tuple,
+                    optional: bool = False, level: str | None = None) -> ResolvedControls:
+    """A whole ``synthesize`` request's controls in one pass: the trajectory through the keys'
+    roots (``keydance.synthesis.controls.make_trajectory``; ``clip_path`` the keys' clip's own,
+    if they come from one clip in order), the target ``factors`` (T, 5), and their forms.
+    ``clip_factors``: whether ``factors`` start from the clip's own; ``factor_options``:
+    (part_factors, velocity_curve, velocity_scale, part_scale) as the person gave them.
+
+    With a model that takes every control optionally (``optional``), what the person did not
+    give is left to it: keys from different clips (or poses) and no ``trajectory``: no path, the
+    model predicts it; a drawn path (line, spline, arc) is followed roughly (its height is the
+    model's), the clip's path or one with a jump or squat exactly; no factor option and no
+    reference clip: no factors; scales or part factors: one speed per part and segment; a
+    velocity curve or the clip's own factors: the curve. Any other model gets every control.
+    ``level`` (``LEVELS``) sets the forms outright."""
+    key_roots = np.stack([k.pose for k in keys])[:, skel.root_index]
+    path, spec = controls.make_trajectory(trajectory, key_roots, key_frames, key_facing, clip_path)
+    path[key_frames] = key_roots  # the keyframes' roots are where the path must pass
+    if level is not None:
+        path_mode, factor_mode = LEVELS[check_level(level)]
+        return ResolvedControls(path, "predicted by the model" if path_mode == "none" else spec, factors,
+                                path_mode, factor_mode)
+    if not optional:
+        return ResolvedControls(path, spec, factors, "exact", "curve")
+    part_factors, velocity_curve, velocity_scale, part_scale = factor_options
+    if trajectory is None and clip_path is None:
+        path_mode, spec = "none", "predicted by the model"
+    elif spec.startswith("clip") or "jump" in spec or "squat" in spec or not _is_drawn(spec):
+        path_mode = "exact"
+    else:
+        path_mode = "rough"
+    if clip_factors or velocity_curve is not None:
+        factor_mode = "curve"
+    elif part_factors or part_scale or velocity_scale != 1.0:
+        factor_mode = "segment"
+    else:
+        factor_mode = "none"
+    return ResolvedControls(path, spec, factors, path_mode, factor_mode)
+
+
+def _is_drawn(spec: str) -> bool:
+    """A generated path's spec (line, spline, arc), not a file of points."""
+    return spec.split(":")[0].split("+")[0] in ("line", "spline", "arc")

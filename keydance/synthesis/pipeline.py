@@ -35,7 +35,7 @@ from keydance.synthesis import controls, ik, ranges
 from keydance.synthesis import variants as variants_
 from keydance.synthesis.export import export_motion, rig_from_keyframes, save_candidate
 from keydance.synthesis.keyframes import Keyframe, clip_controls, normalise_keyframes
-from keydance.synthesis.levels import LEVELS, check_serves, serves
+from keydance.synthesis.levels import check_serves, resolve_request, serves
 
 log = logging.getLogger(__name__)
 
@@ -169,11 +169,8 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
         part and segment), seeded by ``seed``.
     follow: make each segment obey its velocity factors after the network (``keydance.synthesis.follow``);
         False keeps the network's own speeds.
-    level: a control level (``keydance.synthesis.levels.LEVELS``) saying how the path and the
-        factors above are read: ``recorded`` every frame of both, ``speeds`` the path and each
-        part's mean per segment, ``sketch`` the path roughly and the means, ``keys`` neither.
-        Default: what the person gave decides (see ``_controls``); a model without
-        ``model.controls`` gets every control as given.
+    level: a control level (``keydance.synthesis.levels.LEVELS``): how the controls above are
+        read; default: what the person gave decides (``levels.resolve_request``).
     Controls outside the training data's range issue ``controls.ControlWarning`` (also listed
     in ``Synthesis.warnings``); bad input raises ``KeydanceError``.
     """
@@ -188,30 +185,12 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
         fps = next((k.motion.fps for k in keys if k.motion is not None), DEFAULT_FPS.get(skel.name, FALLBACK_FPS))
 
     key_facing = facing_angle(np.stack([k.pose for k in keys]), skel)
-    c = _controls(keys, key_frames, lengths, skel, key_facing, trajectory, stats,
-                  (part_factors, velocity_curve, velocity_scale, part_scale), serves(net, "keys"))
-    if level is not None:
-        check_serves(net, level)
-        path_mode, factor_mode = LEVELS[level]
-        c = c._replace(path_mode=path_mode, factor_mode=factor_mode,
-                       spec="predicted by the model" if path_mode == "none" else c.spec)
-    path, spec, factors = c.path, c.spec, c.factors
-    messages = ranges.check_ranges(path if c.path_mode != "none" else None,
-                                   factors if c.factor_mode != "none" else None, stats)
-    rng = np.random.default_rng(seed)
-    first = _generate(net, skel, keys, key_frames, [(path, factors)], device, follow, c.path_mode, c.factor_mode)
-    if c.path_mode == "none" or c.factor_mode == "none":
-        # The model chose the path or the speeds: the variants vary its own choice (its root
-        # path followed roughly, its speeds per segment), so that the candidates differ.
-        path = first[0][:, skel.root_index] if c.path_mode == "none" else path
-        factors = velocity_factors(velocities(first[0]), skel) if c.factor_mode == "none" else factors
-        modes = ("rough" if c.path_mode == "none" else c.path_mode,
-                 "segment" if c.factor_mode == "none" else c.factor_mode)
-    else:
-        modes = (c.path_mode, c.factor_mode)
-    plans = [(path, factors)] + [variants_.perturb(path, factors, key_frames, key_facing, rng, lateral_cm,
-                                                   factor_fraction) for _ in range(variants - 1)]
-    raw = first + (_generate(net, skel, keys, key_frames, plans[1:], device, follow, *modes) if variants > 1 else [])
+    c = _request_controls(net, keys, key_frames, lengths, skel, key_facing, trajectory, stats,
+                          (part_factors, velocity_curve, velocity_scale, part_scale), level)
+    messages = ranges.check_ranges(c.path if c.path_mode != "none" else None,
+                                   c.factors if c.factor_mode != "none" else None, stats)
+    raw, plans = _candidates(net, skel, keys, key_frames, key_facing, c, variants, seed, lateral_cm,
+                             factor_fraction, device, follow)
     _require_finite(raw, "the network's output")
     rig, reference = rig_from_keyframes(keys, skel, key_frames, fps)
     candidates = [_post_process(raw_c, traj, fac, key_frames, skel, rig, reference, foot_lock, fps)
@@ -219,7 +198,7 @@ def synthesize(checkpoint, keyframes: Sequence, lengths: Sequence[int], trajecto
     _require_finite([c.positions for c in candidates] + [c.motion.positions for c in candidates], "the dance")
     key_err = _keyframe_error(candidates, keys, key_frames, messages)
     return Synthesis(candidates=candidates, key_frames=key_frames, keyframes=keys, lengths=lengths, skeleton=skel,
-                     fps=float(fps), trajectory_spec=spec, warnings=messages, keyframe_error=key_err,
+                     fps=float(fps), trajectory_spec=c.spec, warnings=messages, keyframe_error=key_err,
                      variant_spread=_variant_spread(candidates), path_mode=c.path_mode, factor_mode=c.factor_mode)
 
 
@@ -285,55 +264,37 @@ def _generate(net, skel: Skeleton, keys: list[Keyframe], key_frames: np.ndarray,
     return out
 
 
-class ResolvedControls(NamedTuple):
-    """A request's controls resolved in one pass: the arrays and the forms the network gets."""
-
-    path: np.ndarray  # (T, 3) cm, world: the root path (where path_mode is "none", a placeholder)
-    spec: str  # the trajectory as the summary names it
-    factors: np.ndarray  # (T, 5) cm/frame (where factor_mode is "none", the training median)
-    path_mode: str  # keydance.synthesis.levels.PATH_MODES
-    factor_mode: str  # keydance.synthesis.levels.FACTOR_MODES
-
-
-def _controls(keys: list[Keyframe], key_frames: np.ndarray, lengths: list[int], skel: Skeleton,
-              key_facing: np.ndarray, trajectory: str | None, stats: Mapping, factor_options: tuple,
-              optional: bool = False) -> ResolvedControls:
-    """The controls of a request: the trajectory through the keyframes' roots, the factors of
-    ``_target_factors`` (``factor_options``: part_factors, velocity_curve, velocity_scale,
-    part_scale), and their forms.
-
-    With a model that takes every control optionally (``optional``), what the person did not
-    give is left to it: keys from different clips (or poses) and no ``trajectory``: no path, the
-    model predicts it; a drawn path (line, spline, arc) is followed roughly (its height is the
-    model's), the clip's path or one with a jump or squat exactly; no factor option and no
-    reference clip: no factors; scales or part factors: one speed per part and segment; a
-    velocity curve or the clip's own factors: the curve. Any other model gets every control."""
-    key_roots = np.stack([k.pose for k in keys])[:, skel.root_index]
+def _request_controls(net, keys: list[Keyframe], key_frames: np.ndarray, lengths: list[int], skel: Skeleton,
+                      key_facing: np.ndarray, trajectory: str | None, stats: Mapping, factor_options: tuple,
+                      level: str | None):
+    """The request's controls resolved in one pass (``levels.resolve_request``): its path, target
+    factors (``_target_factors``) and their forms; a ``level`` the network cannot serve refused."""
+    if level is not None:
+        check_serves(net, level)
     clip_path, clip_factors = clip_controls(keys, key_frames, lengths, skel)
-    path, spec = controls.make_trajectory(trajectory, key_roots, key_frames, key_facing, clip_path)
-    path[key_frames] = key_roots  # the keyframes' roots are where the path must pass
     factors = _target_factors(clip_factors, stats, int(key_frames[-1]) + 1, *factor_options)
-    if not optional:
-        return ResolvedControls(path, spec, factors, "exact", "curve")
-    part_factors, velocity_curve, velocity_scale, part_scale = factor_options
-    if trajectory is None and clip_path is None:
-        path_mode, spec = "none", "predicted by the model"
-    elif spec.startswith("clip") or "jump" in spec or "squat" in spec or not _is_drawn(spec):
-        path_mode = "exact"
-    else:
-        path_mode = "rough"
-    if clip_factors is not None or velocity_curve is not None:
-        factor_mode = "curve"
-    elif part_factors or part_scale or velocity_scale != 1.0:
-        factor_mode = "segment"
-    else:
-        factor_mode = "none"
-    return ResolvedControls(path, spec, factors, path_mode, factor_mode)
+    return resolve_request(keys, key_frames, skel, key_facing, trajectory, clip_path, factors,
+                           clip_factors is not None, factor_options, serves(net, "keys"), level)
 
 
-def _is_drawn(spec: str) -> bool:
-    """A generated path's spec (line, spline, arc), not a file of points."""
-    return spec.split(":")[0].split("+")[0] in ("line", "spline", "arc")
+def _candidates(net, skel: Skeleton, keys: list[Keyframe], key_frames: np.ndarray, key_facing: np.ndarray,
+                c, variants: int, seed: int, lateral_cm: float, factor_fraction: float, device, follow: bool):
+    """(the network's (T, J, 3) output per candidate, each candidate's (path, factors) plan). The
+    first candidate has the controls as given; the others perturb them (``variants_.perturb``).
+    Where the model chose the path or the speeds, the others vary its own choice (its root path
+    followed roughly, its speeds per segment), so that the candidates differ."""
+    rng = np.random.default_rng(seed)
+    path, factors = c.path, c.factors
+    first = _generate(net, skel, keys, key_frames, [(path, factors)], device, follow, c.path_mode, c.factor_mode)
+    modes = (c.path_mode, c.factor_mode)
+    if c.path_mode == "none":
+        path, modes = first[0][:, skel.root_index], ("rough", modes[1])
+    if c.factor_mode == "none":
+        factors, modes = velocity_factors(velocities(first[0]), skel), (modes[0], "segment")
+    plans = [(path, factors)] + [variants_.perturb(path, factors, key_frames, key_facing, rng, lateral_cm,
+                                                   factor_fraction) for _ in range(variants - 1)]
+    rest = _generate(net, skel, keys, key_frames, plans[1:], device, follow, *modes) if variants > 1 else []
+    return first + rest, plans
 
 
 def _check_variants(variants) -> None:
