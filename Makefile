@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-all install bench clean test-studio
+.PHONY: demo test test-all install bench clean test-studio studio
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -33,6 +33,11 @@ STUDIO_STAMP := $(VENV)/.installed-studio
 $(STUDIO_STAMP): $(STAMP) pyproject.toml
 	$(BIN)/pip install -q -e '.[test,studio]'
 	touch $@
+
+# The studio on the melody clips beside the checkout (CLIPS=... for others).
+CLIPS ?= ../shared/data/melody
+studio: $(STUDIO_STAMP)
+	$(BIN)/keydance studio $(CLIPS)
 
 test-studio: $(STUDIO_STAMP)
 	$(BIN)/python -m pytest tests/test_studio.py tests/test_studio_browser.py

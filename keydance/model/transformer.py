@@ -37,7 +37,8 @@ from keydance.model.config import NOT_A_SETTING, LossConfig, TrainConfig
 from keydance.model.layers import CONTROL_STATS, POSE_STATS, CanonicalNet, rotate_y
 from keydance.model.registry import FamilyConfig, ModelFamily, with_overrides
 from keydance.skeleton import PART_NAMES, Skeleton
-from keydance.model.controls import FACTOR_MODES, PATH_MODES, ControlDropConfig, control_inputs
+from keydance.model.control_inputs import control_inputs
+from keydance.model.controls import FACTOR_MODES, PATH_MODES, ControlDropConfig
 
 KIND = "transformer"
 #: The given root path is read at these frame offsets around every frame.
