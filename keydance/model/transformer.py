@@ -314,7 +314,15 @@ def transformer_losses(pred: dict, batch: dict, net: TransformerNet, cfg: Transf
         free = (pred["path_mode"] < 2)[:, None, None]
         paper_pred = {**pred, "root": torch.where(free, batch["root"][:, 1:], pred["root"])}
     losses = compute_losses(paper_pred, batch, net, cfg.loss, batch["bones"], use_key=not cfg.train.no_key_loss)
-    gt = net.to_global(batch["local"][:, 1:], batch["root"][:, 1:], batch["facing"][:, 1:])
+    gt_root = batch["root"][:, 1:]
+    if "path_mode" in pred:
+        # A rough path is followed on the floor: the recorded poses are scored as if they had
+        # travelled along it (else the position L1 teaches the pose to lean towards where the
+        # recording's root was, away from the path it is on).
+        rough = (pred["path_mode"] == 1)[:, None]
+        floor = torch.stack([pred["root"][..., 0], gt_root[..., 1], pred["root"][..., 2]], -1).detach()
+        gt_root = torch.where(rough[..., None], floor, gt_root)
+    gt = net.to_global(batch["local"][:, 1:], gt_root, batch["facing"][:, 1:])
     err = (pred["positions"] - gt).abs().sum((-1, -2)).mean(-1) / cfg.loss.length_unit_cm  # (B,)
     if "gt_weight" in batch:
         w = batch["gt_weight"]
