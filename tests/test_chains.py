@@ -20,7 +20,7 @@ from keydance.evaluate.chains import (
 )
 
 CLIP = MELODY / "DANCE_W_10"  # a test clip of checkpoints/melody.pt, 1224 frames
-CHECKPOINT = REPO / "checkpoints" / "melody.pt"
+CHECKPOINT = REPO / "checkpoints" / "melody-per-frame-controls.pt"  # it needs a path: refused at keys
 needs_clip = pytest.mark.skipif(not CLIP.is_dir(), reason=f"motion data not found at {CLIP}")
 
 

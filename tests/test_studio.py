@@ -22,7 +22,8 @@ pytest.importorskip("httpx2" if __import__("importlib").util.find_spec("httpx2")
 
 from fastapi.testclient import TestClient  # noqa: E402
 
-CK = REPO / "checkpoints" / "melody.pt"
+CK = REPO / "checkpoints" / "melody.pt"  # every control optional: it predicts the path
+PLAIN = REPO / "checkpoints" / "melody-per-frame-controls.pt"  # needs a path
 CLIP = MELODY / "DANCE_C_8"
 pytestmark = [needs_data, pytest.mark.skipif(not CK.is_file(), reason="checkpoints/melody.pt not found")]
 
@@ -31,7 +32,7 @@ pytestmark = [needs_data, pytest.mark.skipif(not CK.is_file(), reason="checkpoin
 def client():
     from keydance.studio.server import create_app
 
-    app = create_app([CLIP], [CK], max_upload=4 * 1024 * 1024)
+    app = create_app([CLIP], [CK, PLAIN], max_upload=4 * 1024 * 1024)
     with TestClient(app) as c:
         yield c
 
@@ -93,13 +94,13 @@ def test_page_and_openapi(client):
         assert path in doc["paths"], path
     assert "Project" in doc["components"]["schemas"]
     info = client.get("/api/info").json()
-    assert info["checkpoints"] == ["melody"] and info["parts"][0] == "trunk"
+    assert info["checkpoints"] == ["melody", "melody-per-frame-controls"] and info["parts"][0] == "trunk"
 
 
 def test_checkpoint_and_clips(client, clip_positions):
     ck = client.get("/api/checkpoints/melody").json()
     assert ck["skeleton"]["name"] == "melody" and len(ck["skeleton"]["joints"]) == 21
-    assert ck["serves_predicted_path"] is False
+    assert ck["serves_predicted_path"] is True
     clips = client.get("/api/clips").json()["clips"]
     assert [c["id"] for c in clips] == ["DANCE_C_8"]
     assert clip_positions.shape == (1271, 21, 3)
@@ -181,7 +182,7 @@ def test_mirrored_key(client, clip_positions):
     lh, rh = skel.index("LeftHand"), skel.index("RightHand")
     # the mirrored left hand is as far from the root as the clip's right hand was
     assert abs(np.linalg.norm(pose[lh] - pose[skel.root_index]) - np.linalg.norm(src[rh] - src[skel.root_index])) < 0.1
-    assert d["segments"][0]["path"] == "keys"  # a mirrored key has no clip path of its own
+    assert d["segments"][0]["path"] == "predicted"  # a mirrored key has no clip path of its own
 
 
 def test_variants_and_pick(client):
@@ -304,8 +305,9 @@ def test_bad_generate_bodies_are_refused(client):
     one_line_error(client.post("/api/generate", json={"project": {"keys": []}}), 422)
     one_line_error(client.post("/api/generate", json={"project": project((100, 0))}), 400)  # one key
     one_line_error(client.post("/api/generate", json={"project": project((100, 0), (2000, 100))}), 400)
-    one_line_error(client.post("/api/generate", json={"project": project((100, 0, {"path": "predicted"}),
-                                                                          (200, 100))}), 400)
+    one_line_error(client.post("/api/generate", json={"project": project((100, 0, {"path": "predicted"}), (200, 100),
+                                                                          checkpoint="melody-per-frame-controls")}),
+                   400)  # a model that needs a path cannot predict it
     e = one_line_error(client.post("/api/generate", json={"project": project((100, 0, {"path": "clip"}),
                                                                               (50, 100))}), 400)
     assert "clip" in e
