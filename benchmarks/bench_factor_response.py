@@ -38,7 +38,7 @@ SCALES = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
 def main() -> int:
     from keydance.checkpoint import load_checkpoint
     from keydance.skeleton import PART_NAMES
-    from keydance.synthesis.pipeline import synthesize
+    from keydance.synthesis.pipeline import load_model, synthesize
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default=str(REPO / "checkpoints" / "melody.pt"))
@@ -81,11 +81,12 @@ def main() -> int:
     print(f"recorded motion on these transitions: acceleration {rec_acc:.3f} cm/frame^2")
     print("| scale | requested (cm/frame) | generated (cm/frame) | generated / requested | acceleration (cm/frame^2) |")
     print("| --- | --- | --- | --- | --- |")
+    model = load_model(ck)  # built once: synthesize takes it as it is
     rows, parts, per_job, refs_per_job = {}, {}, {}, {}
     for s in SCALES:
         req, gen, acc, flo, pinned = [], [], [], [], []
         for p, k in jobs:
-            r = synthesize(ck, [f"{p}@{k}", f"{p}@{k + N}"], [N], velocity_scale=s, follow=args.follow,
+            r = synthesize(model, [f"{p}@{k}", f"{p}@{k + N}"], [N], velocity_scale=s, follow=args.follow,
                            level=args.controls)
             requested = r.target_factors[1:N].mean(axis=0)  # (5,)
             req.append(requested)
