@@ -89,7 +89,7 @@ def test_no_import_cycle():
     assert cycles(import_graph()) == []
 
 
-#: The package from the bottom up, as the README's layout section lists it: a module may import
+#: The package from the bottom up, as docs/layout.md lists it: a module may import
 #: its own layer and the ones below, never one above (imports inside functions count too).
 LAYERS = [
     ["keydance.errors"],
