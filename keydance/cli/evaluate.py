@@ -3,6 +3,7 @@ work is in ``keydance.evaluate.protocol`` and ``keydance.evaluate.report``."""
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -150,6 +151,14 @@ def _write_answers(out: Path, reqs: list[dict], motions: dict, fns: dict, groups
     print(f"{len(reqs)} requests -> {out}")
 
 
+@functools.cache
+def _network(checkpoint: str):
+    """The checkpoint's network, built once for every chain request of the file."""
+    from keydance.checkpoint import build_model, load_checkpoint
+
+    return build_model(load_checkpoint(checkpoint))[0]
+
+
 def _fill_chain(args, fns: dict, r: dict, motion):
     """One chain request's frames K0..K_last: the model fills it at its level in one pass, key to
     key (``keydance.synthesis.inference.generate_chain``); another method fills each segment."""
@@ -160,11 +169,10 @@ def _fill_chain(args, fns: dict, r: dict, motion):
     if args.method != "model":
         segs = [fn(motion, [(a, b - a)])[0] for a, b in zip(frames, frames[1:])]
         return np.concatenate([segs[0][:1]] + [s[1:] for s in segs]).astype(np.float64)
-    from keydance.checkpoint import build_model, load_checkpoint
     from keydance.features import motion_features
     from keydance.synthesis.inference import generate_chain
 
-    net, _, skel = build_model(load_checkpoint(args.checkpoint))
+    net = _network(args.checkpoint)
     pos, feats = motion.select(skel.joints), motion_features(motion, skel)
     k0, k1 = frames[0], frames[-1]
     return generate_chain(net, skel, pos[frames], frames, level, trajectory=feats.root_position[k0:k1 + 1],

@@ -190,8 +190,8 @@ def model_fill(net, skeleton: Skeleton, level: str = "keys", follow: bool = Fals
     network cannot serve is refused here (``levels.check_serves``'s KeydanceError). ``follow``:
     the velocity-factor following step of ``generate`` (off: the network's own motion; it does
     nothing at ``keys``, where no factors are given). The result carries ``.many``."""
-    from keydance.synthesis.inference import Request, generate
-    from keydance.synthesis.levels import check_level, check_serves, resolve
+    from keydance.synthesis.inference import Chain, generate_chains
+    from keydance.synthesis.levels import check_level, check_serves
 
     check_serves(net, check_level(level))
     cache = _ClipCache(skeleton)
@@ -199,22 +199,10 @@ def model_fill(net, skeleton: Skeleton, level: str = "keys", follow: bool = Fals
     def many(motion: Motion, key_lists: Sequence[Sequence[int]]) -> list[np.ndarray]:
         ks = [_check_keys(motion, keys) for keys in key_lists]
         _, gt, f = cache(motion)
-        filled = [[gt[k[0]]] for k in ks]  # per chain, the frames so far (keys[0] first)
-        before = [gt[k[0] - 1] if k[0] > 0 else None for k in ks]
-        for seg in range(max(len(k) for k in ks) - 1):
-            live = [c for c, k in enumerate(ks) if seg < len(k) - 1]
-            reqs = []
-            for c in live:
-                a, b = int(ks[c][seg]), int(ks[c][seg + 1])
-                ctl = resolve(level, f.root_position[a], f.root_position[b], b - a,
-                              trajectory=f.root_position[a:b + 1], factors=f.velocity_factors[a:b + 1])
-                reqs.append(Request(gt[a], gt[b], ctl.trajectory, ctl.factors, before[c],
-                                    ctl.path_mode, ctl.factor_mode))
-            out = generate(net, reqs, skeleton, batch_size=batch_size, follow=follow)
-            for c, pos in zip(live, out):
-                filled[c].extend(pos[1:])
-                before[c] = pos[-2]  # the generated frame before the next key
-        return [_finish(np.stack(fr), gt, k) for fr, k in zip(filled, ks)]
+        chains = [Chain(gt[k], [int(x) for x in k], f.root_position[k[0]:k[-1] + 1],
+                        f.velocity_factors[k[0]:k[-1] + 1], before=gt[k[0] - 1] if k[0] > 0 else None) for k in ks]
+        filled = generate_chains(net, skeleton, chains, level, follow=follow, batch_size=batch_size)
+        return [_finish(fr, gt, k) for fr, k in zip(filled, ks)]
 
     def fill(motion: Motion, keys: Sequence[int]) -> np.ndarray:
         return many(motion, [keys])[0]

@@ -169,34 +169,56 @@ def model_predict_fn(net, skeleton: Skeleton, batch_size: int = 256, follow: boo
     return predict
 
 
+@dataclass
+class Chain:
+    """A chain of keys to fill: (K, J, 3) key poses at the increasing ``frames`` (K >= 2).
+    trajectory (T, 3) and factors (T, 5) cover frames[0]..frames[-1] where the level reads them;
+    speeds (K-1, 5) or (5,): one speed per part for each segment, in place of the factors'
+    means; before: (J, 3) the pose of the frame before the first key (motion the animator has)."""
+
+    keys: np.ndarray
+    frames: list[int]
+    trajectory: np.ndarray | None = None
+    factors: np.ndarray | None = None
+    speeds: np.ndarray | None = None
+    before: np.ndarray | None = None
+
+    def request(self, i: int, level: str, before: np.ndarray | None, root_index: int) -> Request:
+        """Segment i (keys i and i+1) at ``level``, the key's velocity read from ``before``."""
+        k0 = int(self.frames[0])
+        a, b = int(self.frames[i]) - k0, int(self.frames[i + 1]) - k0
+        speeds = None
+        if self.speeds is not None:
+            rows = np.asarray(self.speeds, np.float64).reshape(-1, NUM_PARTS)
+            speeds = rows[min(i, len(rows) - 1)]
+        key1, key2 = np.asarray(self.keys[i], np.float64), np.asarray(self.keys[i + 1], np.float64)
+        c = resolve(level, key1[root_index], key2[root_index], b - a,
+                    trajectory=None if self.trajectory is None else self.trajectory[a:b + 1],
+                    factors=None if self.factors is None else self.factors[a:b + 1], speeds=speeds)
+        return Request(key1, key2, c.trajectory, c.factors, before, c.path_mode, c.factor_mode)
+
+
+def generate_chains(net, skeleton: Skeleton, chains: list[Chain], level: str = DEFAULT_LEVEL, *,
+                    follow: bool = False, device="cpu", batch_size: int = 256) -> list[np.ndarray]:
+    """Chains of keys filled at one control level: per chain (frames[-1] - frames[0] + 1, J, 3)
+    world cm, every key exactly at its frame. Segment i of every chain goes in one ``generate``
+    call; each later key's velocity is read from the frame the segment before it generated."""
+    out = [[np.asarray(c.keys[0], np.float64)[None]] for c in chains]
+    prev = [c.before for c in chains]
+    for i in range(max(len(c.frames) for c in chains) - 1):
+        live = [j for j, c in enumerate(chains) if i < len(c.frames) - 1]
+        reqs = [chains[j].request(i, level, prev[j], skeleton.root_index) for j in live]
+        for j, seg in zip(live, generate(net, reqs, skeleton, batch_size=batch_size, device=device, follow=follow)):
+            out[j].append(seg[1:])
+            prev[j] = seg[-2]
+    return [np.concatenate(o) for o in out]
+
+
 def generate_chain(net, skeleton: Skeleton, keys: np.ndarray, frames, level: str = DEFAULT_LEVEL, *,
                    trajectory: np.ndarray | None = None, factors: np.ndarray | None = None,
                    speeds: np.ndarray | None = None, before: np.ndarray | None = None,
                    follow: bool = False, device="cpu") -> np.ndarray:
-    """A chain of keys filled at one control level: (frames[-1] - frames[0] + 1, J, 3) world cm,
-    every key exactly at its frame.
-
-    keys: (K, J, 3) key poses at the increasing ``frames`` (K >= 2). trajectory (T, 3) and
-    factors (T, 5) cover frames[0]..frames[-1] where the level reads them; speeds (K-1, 5) or
-    (5,): one speed per part for each segment, in place of the factors' means. before: (J, 3)
-    the pose of the frame before the first key (motion the animator has), else none. Each later
-    key's velocity is read from the frame the segment before it generated."""
-    frames = [int(f) for f in frames]
-    k0 = frames[0]
-    out = [np.asarray(keys[0], np.float64)[None]]
-    prev = before
-    for i in range(len(frames) - 1):
-        a, b = frames[i] - k0, frames[i + 1] - k0
-        N = b - a
-        seg_speeds = None if speeds is None else np.asarray(speeds, np.float64).reshape(-1, NUM_PARTS)[
-            min(i, len(np.asarray(speeds).reshape(-1, NUM_PARTS)) - 1)]
-        r = skeleton.root_index
-        c = resolve(level, keys[i][r], keys[i + 1][r], N,
-                    trajectory=None if trajectory is None else trajectory[a:b + 1],
-                    factors=None if factors is None else factors[a:b + 1], speeds=seg_speeds)
-        q = Request(np.asarray(keys[i], np.float64), np.asarray(keys[i + 1], np.float64), c.trajectory, c.factors,
-                    prev, c.path_mode, c.factor_mode)
-        seg = generate(net, [q], skeleton, device=device, follow=follow)[0]
-        out.append(seg[1:])
-        prev = seg[-2]
-    return np.concatenate(out)
+    """One chain of keys filled at one control level (``Chain`` says what each argument is):
+    (frames[-1] - frames[0] + 1, J, 3) world cm, every key exactly at its frame."""
+    chain = Chain(keys, [int(f) for f in frames], trajectory, factors, speeds, before)
+    return generate_chains(net, skeleton, [chain], level, follow=follow, device=device)[0]
