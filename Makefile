@@ -77,5 +77,6 @@ $(BLENDER_STAMP):
 	$(BLENDER_VENV)/bin/pip install -q bpy==5.0.1 numpy pytest
 	touch $@
 
-test-blender: $(BLENDER_STAMP) $(STAMP)
+# The studio extra too: tests/blender/test_studio_export.py imports the BVH that `keydance studio` exports.
+test-blender: $(BLENDER_STAMP) $(STUDIO_STAMP)
 	$(BLENDER_VENV)/bin/python -m pytest tests/blender -o addopts= -q

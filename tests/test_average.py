@@ -73,6 +73,7 @@ def test_average_refuses_another_network_or_split_or_bad_weights(pair):
     assert not (tmp / "soup.pt").exists()
 
 
+@pytest.mark.slow
 def test_average_and_slim_commands(pair):
     from conftest import run_cli
 
@@ -95,6 +96,7 @@ def test_average_and_slim_commands(pair):
     assert json.loads(run_cli("info", tmp / "soup-slim.pt", "--json").stdout)["slim_of"] == f"soup.pt (step {a['step']})"
 
 
+@pytest.mark.slow
 def test_average_and_slim_commands_refuse_bad_input_in_one_line(pair):
     from conftest import run_cli
 

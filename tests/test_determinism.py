@@ -22,6 +22,7 @@ def tiny(tmp_path_factory):
     return folder, cache, cfg
 
 
+@pytest.mark.slow
 def test_same_seed_same_weights(tiny):
     from keydance.checkpoint import load_checkpoint
 

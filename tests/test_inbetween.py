@@ -86,6 +86,7 @@ def test_bad_requests_are_one_line_errors(tmp_path):
 
 @needs_data
 @pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped checkpoint")
+@pytest.mark.slow
 def test_follow_switch_through_inbetween(tmp_path):
     """The default model output follows the clip's velocity factors more closely than
     --no-follow does, and interpolation+follow more closely than interpolation; keys stay exact."""

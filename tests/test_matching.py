@@ -43,6 +43,7 @@ def _truth(motion, skel, k1s, n):
     return pos[np.asarray(k1s)[:, None] + np.arange(n + 1)]
 
 
+@pytest.mark.slow
 def test_database_holds_only_training_frames(ck, matcher):
     train = split_stems(ck, "train")
     assert set(matcher.names) <= set(ck["split"]) and all(ck["split"][n] == "train" for n in matcher.names)

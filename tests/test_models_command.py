@@ -60,6 +60,7 @@ def test_text_lists_the_folder_and_the_models(shipped):
     assert "skeleton cyprus" in cyprus and "needs a root path" in cyprus
 
 
+@pytest.mark.slow
 def test_a_model_that_predicts_the_path(tmp_path):
     """A checkpoint trained with model.controls (here the plain Transformer widened) serves the
     keys level; files and folders given are described in place of the shipped folder, an

@@ -123,12 +123,12 @@ def test_studio_end_to_end(server, browser):
     ActionChains(d).send_keys(Keys.ARROW_RIGHT * 75).perform()
     _wait(lambda: body.get_attribute("data-frame") == "75", timeout=20, what="frame 75")
     before = _canvas(d)
-    # the trunk's speed slider of the selected (second) segment, moved with the keyboard
+    # the right arm's speed slider of the selected (second) segment, moved with the keyboard
     assert "frames 50" in d.find_element("id", "segment-title").text
-    slider = d.find_element("id", "speed-trunk")
+    slider = d.find_element("id", "speed-right_arm")
     for _ in range(16):
         slider.send_keys(Keys.ARROW_RIGHT)
-    assert d.find_element("id", "speed-trunk-v").text == "1.80"
+    assert d.find_element("id", "speed-right_arm-v").text == "1.80"
     _wait(lambda: _ready(d) and body.get_attribute("data-dance") not in (None, first), what="the new dance")
     assert body.get_attribute("data-frame") == "75"
     time.sleep(0.2)

@@ -56,6 +56,7 @@ def train_cli(cache, cfg, out, *extra):
 
 
 @needs_data
+@pytest.mark.slow
 def test_resume_continues_exactly(cache, tiny_config, tmp_path):
     train_cli(cache, tiny_config, tmp_path / "straight", "--max-steps", "6")
     train_cli(cache, tiny_config, tmp_path / "split", "--max-steps", "3")
@@ -74,6 +75,7 @@ def test_resume_continues_exactly(cache, tiny_config, tmp_path):
 
 
 @needs_data
+@pytest.mark.slow
 def test_refuses_to_overwrite_a_run(cache, tiny_config, tmp_path):
     train_cli(cache, tiny_config, tmp_path / "run", "--max-steps", "1")
     r = run_cli("train", "--preset", "cpu", "--config", tiny_config, "--data", cache, "--out", tmp_path / "run",
@@ -81,6 +83,7 @@ def test_refuses_to_overwrite_a_run(cache, tiny_config, tmp_path):
     assert r.returncode == 2 and "--resume" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 @needs_data
 def test_torchrun_two_processes(cache, tiny_config, tmp_path):
     torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
@@ -127,6 +130,7 @@ def test_torchrun_stops_every_rank_on_sigterm(cache, tmp_path):
 
 
 @needs_data
+@pytest.mark.slow
 def test_info_and_plot(cache, tiny_config, tmp_path):
     train_cli(cache, tiny_config, tmp_path / "run", "--max-steps", "4")
     r = run_cli("info", tmp_path / "run" / "checkpoint-last.pt", "--json")

@@ -61,6 +61,7 @@ from keydance.kinematics import interpolate_pose, shortest_turn
 from keydance.metrics import root_relative
 from keydance.motion import Motion
 from keydance.skeleton import Skeleton
+from keydance.synthesis.paths import catmull_rom
 
 #: Key spacings G (frames) of the chain protocol.
 CHAIN_GAPS = (10, 30, 60)
@@ -145,30 +146,6 @@ def interpolation_fill(motion: Motion, keys: Sequence[int]) -> np.ndarray:
                                                  f.facing_angle[a], f.facing_angle[b], alpha)
         root[sl] = f.root_position[a] * (1 - alpha[:, None]) + f.root_position[b] * alpha[:, None]
     return _finish(positions_from_features(root, facing, local, skel.root_index), gt, k)
-
-
-def catmull_rom(times: np.ndarray, values: np.ndarray, frames: np.ndarray) -> np.ndarray:
-    """The C1 cubic Catmull-Rom spline through (times[i], values[i]) at ``frames``.
-
-    times: (K,) increasing, K >= 2; values: (K, ...); frames: (F,) within [times[0], times[-1]].
-    Inner tangents are central differences over the neighbouring keys, end tangents one-sided
-    (the end segment's chord); with equal spacing this is the uniform Catmull-Rom spline.
-    Returns (F, ...)."""
-    t = np.asarray(times, np.float64)
-    p = np.asarray(values, np.float64)
-    x = np.asarray(frames, np.float64)
-    m = np.empty_like(p)  # tangents, value per frame
-    m[1:-1] = (p[2:] - p[:-2]) / (t[2:] - t[:-2]).reshape(-1, *[1] * (p.ndim - 1))
-    m[0] = (p[1] - p[0]) / (t[1] - t[0])
-    m[-1] = (p[-1] - p[-2]) / (t[-1] - t[-2])
-    i = np.clip(np.searchsorted(t, x, side="right") - 1, 0, len(t) - 2)
-    h = t[i + 1] - t[i]
-    s = (x - t[i]) / h
-    shape = (-1, *[1] * (p.ndim - 1))
-    s, h = s.reshape(shape), h.reshape(shape)
-    s2, s3 = s * s, s * s * s
-    h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2
-    return h00 * p[i] + h10 * h * m[i] + h01 * p[i + 1] + h11 * h * m[i + 1]
 
 
 def spline_fill(motion: Motion, keys: Sequence[int]) -> np.ndarray:

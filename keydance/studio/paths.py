@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from keydance.skeleton import Skeleton
+from keydance.synthesis.paths import catmull_rom
 
 
 def mirror_pose(pose: np.ndarray, skel: Skeleton, plane_of: np.ndarray | None = None) -> np.ndarray:
@@ -25,26 +26,14 @@ def mirror_pose(pose: np.ndarray, skel: Skeleton, plane_of: np.ndarray | None = 
 
 
 def hermite_path(roots: np.ndarray, times: np.ndarray, i: int) -> np.ndarray:
-    """(N+1, 3): segment i of a C1 spline through the keys' roots (x, z: cubic Hermite with
-    Catmull-Rom tangents in frame time; height linear), frames times[i]..times[i+1]."""
+    """(N+1, 3): segment i, frames times[i]..times[i+1], of the C1 Catmull-Rom spline through the
+    keys' roots on the floor (x, z; ``keydance.synthesis.paths.catmull_rom``), height linear."""
     t = np.asarray(times, float)
-    P = np.asarray(roots, float)[:, [0, 2]]
-    K = len(P)
-
-    def tangent(k: int) -> np.ndarray:
-        if K < 2:
-            return np.zeros(2)
-        a, b = max(k - 1, 0), min(k + 1, K - 1)
-        return (P[b] - P[a]) / (t[b] - t[a])
-
-    N = int(t[i + 1] - t[i])
-    s = np.arange(N + 1) / N
-    h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
-    h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
-    xz = (h00[:, None] * P[i] + h10[:, None] * N * tangent(i) + h01[:, None] * P[i + 1]
-          + h11[:, None] * N * tangent(i + 1))
-    out = np.empty((N + 1, 3))
-    out[:, 0], out[:, 2] = xz[:, 0], xz[:, 1]
+    roots = np.asarray(roots, float)
+    frames = np.arange(t[i], t[i + 1] + 1)
+    s = (frames - t[i]) / (t[i + 1] - t[i])
+    out = np.empty((len(frames), 3))
+    out[:, [0, 2]] = catmull_rom(t, roots[:, [0, 2]], frames)
     out[:, 1] = roots[i][1] + s * (roots[i + 1][1] - roots[i][1])
     return out
 

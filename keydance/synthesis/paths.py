@@ -1,7 +1,12 @@
 """Root path shapes through the keyframes' roots on the output timeline (frame 0 = the first
 keyframe, keyframe i at ``key_frames[i]``): lines, a spline, circular arcs, and height
 profiles. key_roots: (K, 3) cm, world frame, Y up; every path is (T, 3) cm with
-``T = key_frames[-1] + 1``. ``keydance.synthesis.controls.make_trajectory`` combines them."""
+``T = key_frames[-1] + 1``. ``keydance.synthesis.controls.make_trajectory`` combines them.
+
+``catmull_rom`` is the local C1 spline through values at key frames: the chain protocol's
+spline baseline fills with it, and the studio's "keys" path is it (a key's move changes only the
+segments beside it and their neighbours, where ``spline_path``, a natural spline, moves
+everywhere)."""
 
 from __future__ import annotations
 
@@ -89,3 +94,27 @@ def height_profile(kind: str, amount: float, frames: int | None, key_frames: np.
         else:
             out[s0:s0 + width + 1] -= amount * (1 - np.cos(2 * np.pi * s)) / 2
     return out
+
+
+def catmull_rom(times: np.ndarray, values: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """The C1 cubic Catmull-Rom spline through (times[i], values[i]) at ``frames``.
+
+    times: (K,) increasing, K >= 2; values: (K, ...); frames: (F,) within [times[0], times[-1]].
+    Inner tangents are central differences over the neighbouring keys, end tangents one-sided
+    (the end segment's chord); with equal spacing this is the uniform Catmull-Rom spline.
+    Returns (F, ...)."""
+    t = np.asarray(times, np.float64)
+    p = np.asarray(values, np.float64)
+    x = np.asarray(frames, np.float64)
+    m = np.empty_like(p)  # tangents, value per frame
+    m[1:-1] = (p[2:] - p[:-2]) / (t[2:] - t[:-2]).reshape(-1, *[1] * (p.ndim - 1))
+    m[0] = (p[1] - p[0]) / (t[1] - t[0])
+    m[-1] = (p[-1] - p[-2]) / (t[-1] - t[-2])
+    i = np.clip(np.searchsorted(t, x, side="right") - 1, 0, len(t) - 2)
+    h = t[i + 1] - t[i]
+    s = (x - t[i]) / h
+    shape = (-1, *[1] * (p.ndim - 1))
+    s, h = s.reshape(shape), h.reshape(shape)
+    s2, s3 = s * s, s * s * s
+    h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2
+    return h00 * p[i] + h10 * h * m[i] + h01 * p[i + 1] + h11 * h * m[i + 1]
