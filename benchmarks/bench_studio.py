@@ -6,7 +6,9 @@ Starts ``keydance studio`` as a subprocess on a free loopback port (or drives on
 running with ``--url``), then runs bounded request loops (``--edits`` per case, and at most
 ``--budget`` seconds each) and prints p50 and p95 for:
 
-- a 100-frame segment, one user (every edit is new, so the segment is generated again);
+- a 100-frame segment, one user (every edit is new, so the segment is generated again), on the
+  clip's own path (both keys from DANCE_C_8 in increasing order) and on the path the model
+  predicts;
 - a 400-frame dance (four 100-frame segments), one user: a slider of one segment (that segment
   again, the three others from the cache) and a moved key (the two segments beside it);
 - the 100-frame segment with 4 users editing at once (4 threads, each its own page).
@@ -60,10 +62,12 @@ class Client:
         return dt * 1000, out["dance"]
 
 
-def project(frames, times, speeds=None) -> dict:
-    keys = [{"clip": "DANCE_C_8", "frame": f, "time": t} for f, t in zip(frames, times)]
+def project(frames, times, speeds=None, path="auto") -> dict:
+    """Keys of DANCE_C_8 (``auto``: in increasing order, the clip's own path; ``predicted``: the
+    model's), with ``speeds`` {segment: {part: multiplier}}."""
+    keys = [{"clip": "DANCE_C_8", "frame": f, "time": t, "segment": {"path": path}} for f, t in zip(frames, times)]
     for i, s in (speeds or {}).items():
-        keys[i]["segment"] = {"speeds": s}
+        keys[i]["segment"]["speeds"] = s
     return {"checkpoint": "melody", "keys": keys}
 
 
@@ -126,6 +130,10 @@ def main() -> None:
                         lambda i: project([100, 200], [0, 100], {0: {"trunk": 1.0 + 0.01 * (i + 1)}}))))
         print(row("100-frame segment, 1 user: key moved (its clip frame)",
                   *loop(c, args.edits, args.budget, lambda i: project([100, 201 + i], [0, 100]))))
+        print(row("100-frame segment, 1 user, path predicted: speed slider",
+                  *loop(c, args.edits, args.budget,
+                        lambda i: project([100, 200], [0, 100], {0: {"right_arm": 1.0 + 0.01 * (i + 1)}},
+                                          path="predicted"))))
         frames, times = [300, 400, 500, 600, 700], [0, 100, 200, 300, 400]
         first, dance = c.generate(project(frames, times, {0: {"trunk": 0.5}}))
         print(row("400-frame dance, 1 user: first generation (4 segments)", [first], [dance["generated"]]))
