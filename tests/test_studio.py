@@ -301,7 +301,9 @@ def test_malformed_project_files_are_refused(client, body, status):
 
 
 def test_bad_generate_bodies_are_refused(client):
-    one_line_error(client.post("/api/generate", content=b"{", headers={"Content-Type": "application/json"}), 422)
+    e = one_line_error(client.post("/api/generate", content=b'{"project": ',
+                                   headers={"Content-Type": "application/json"}), 422)
+    assert e == "the request body is not valid JSON at character 12", e
     one_line_error(client.post("/api/generate", json={"project": {"keys": []}}), 422)
     one_line_error(client.post("/api/generate", json={"project": project((100, 0))}), 400)  # one key
     one_line_error(client.post("/api/generate", json={"project": project((100, 0), (2000, 100))}), 400)
@@ -420,3 +422,13 @@ def test_studio_command_warns_off_the_loopback(capsys):
     assert "warning: --host 192.0.2.1 is not the loopback" in err
     assert code == 2 and err.strip().splitlines()[-1].startswith("keydance: error: cannot listen on 192.0.2.1")
     assert main(["studio", "--checkpoint", str(REPO / "nope.pt"), "--no-browser"]) == 2
+
+
+def test_studio_command_refuses_a_damaged_checkpoint_at_start(tmp_path, capsys):
+    from keydance.cli.app import main
+
+    bad = tmp_path / "bad.pt"
+    bad.write_text("not a checkpoint")
+    assert main(["studio", str(CLIP), "--checkpoint", str(bad), "--port", "0", "--no-browser"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"keydance: error: {bad}") and "checkpoint" in err[0], err

@@ -34,6 +34,7 @@ def _studio(args) -> None:
     allowed = ["127.0.0.1", "localhost", "::1", args.host.strip("[]")] if loopback else None
     app = create_app(args.clips, args.checkpoint or (), max_upload=int(args.max_upload_mb * 1024 * 1024),
                      allowed_hosts=allowed)
+    app.state.engine.checkpoints.load_all()  # a bad checkpoint is refused now, in one line
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

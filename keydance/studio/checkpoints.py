@@ -56,6 +56,12 @@ class Checkpoints:
                 entry.model = load_model(entry.path)
             return entry.model
 
+    def load_all(self) -> None:
+        """Load every checkpoint now, so that a damaged or foreign file is refused when the studio
+        starts (a ``KeydanceError`` naming it), not at the page's first request."""
+        for name in self.entries:
+            self.get(name)
+
     def describe(self, name: str) -> dict:
         from keydance.synthesis.levels import serves
 

@@ -189,6 +189,10 @@ def validation_line(errors) -> str:
     if not errors:
         return "invalid"
     e = errors[0]
+    if e.get("type") == "json_invalid":  # FastAPI's loc is then the character offset
+        offset = next((p for p in e.get("loc", ()) if isinstance(p, int)), None)
+        at = f" at character {offset}" if offset is not None else ""
+        return f"the request body is not valid JSON{at}"
     where = ".".join(str(p) for p in e.get("loc", ()) if p != "body")
     msg = str(e.get("msg", "invalid")).replace("\n", " ")
     more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
