@@ -7,6 +7,8 @@ import sys
 import warnings
 from contextlib import contextmanager
 
+from keydance.model.controls import LEVELS
+
 
 @contextmanager
 def _warnings_to_stderr():
@@ -118,7 +120,7 @@ def register(sub) -> None:
                    help="clip (default with one clip), spline, line, arc:RADIUS_CM, jump:HEIGHT_CM[:FRAMES], "
                         "squat:DEPTH_CM[:FRAMES], BASE+jump:H, or a CSV of frame,x,y,z; without it, keys from "
                         "several clips: the path predicted where the model can (else spline)")
-    s.add_argument("--controls", choices=("recorded", "speeds", "sketch", "keys"), metavar="LEVEL",
+    s.add_argument("--controls", choices=tuple(LEVELS), metavar="LEVEL",
                    help="how the controls given are read: recorded (every frame), speeds (the path, a mean "
                         "speed per part and segment), sketch (the path roughly, the means), keys (neither)")
     s.add_argument("--velocity-scale", type=VELOCITY_SCALE.arg, default=1.0, metavar="S",
