@@ -89,3 +89,9 @@ def interpolate_pose(local1, local2, facing1, facing2, alpha):
     [0, 1] broadcasts against the facing angles. Returns (local (..., J-1, 3), facing (...))."""
     local = local1 + (local2 - local1) * alpha[..., None, None]
     return local, facing1 + shortest_turn(facing2 - facing1) * alpha
+
+
+def carry_root(positions: np.ndarray, path: np.ndarray, root_index: int) -> np.ndarray:
+    """(..., F, J, 3) poses each moved rigidly (translated) so that its root is at ``path``
+    (..., F, 3) on the same frame."""
+    return positions + (np.asarray(path, np.float64) - positions[..., root_index, :])[..., None, :]

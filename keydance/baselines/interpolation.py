@@ -24,7 +24,7 @@ import numpy as np
 
 from keydance.errors import KeydanceError
 from keydance.features import compute_features, positions_from_features
-from keydance.kinematics import interpolate_pose
+from keydance.kinematics import carry_root, interpolate_pose
 from keydance.motion import Motion, forward_kinematics
 from keydance.skeleton import Skeleton
 
@@ -82,7 +82,7 @@ def interpolate_batch(motion: Motion, k1: Sequence[int] | np.ndarray, length: in
         pos, _ = forward_kinematics(rot.reshape(-1, J, 4), tr.reshape(-1, J, 3), motion.parents)
         idx = [motion.joints.index(n) for n in skel.joints]
         pos = pos.reshape(B, length + 1, J, 3)[:, :, idx]  # (B, N+1, Js, 3)
-        return pos + (gt[frames, r] - pos[:, :, r])[:, :, None]
+        return carry_root(pos, gt[frames, r], r)
     feats = compute_features(gt, skel)
     local, facing = interpolate_pose(feats.local_positions[k1][:, None], feats.local_positions[k2][:, None],
                                      feats.facing_angle[k1][:, None], feats.facing_angle[k2][:, None],
@@ -119,6 +119,6 @@ def predict_at(level: str):
         pos = predict(motion, requests)
         r = motion.skeleton.root_index
         line = np.stack([straight_line(p[0, r], p[-1, r], len(p) - 1) for p in pos])  # (B, N+1, 3)
-        return pos + (line - pos[:, :, r])[:, :, None]
+        return carry_root(pos, line, r)
 
     return on_line

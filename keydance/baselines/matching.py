@@ -49,7 +49,7 @@ import numpy as np
 
 from keydance.errors import KeydanceError
 from keydance.features import Features, compute_features, motion_features, positions_from_features
-from keydance.kinematics import shortest_turn
+from keydance.kinematics import carry_root, shortest_turn
 from keydance.motion import Motion
 from keydance.rotations import rotate_y
 from keydance.skeleton import Skeleton
@@ -345,7 +345,7 @@ class MotionMatching:
                                       self.skeleton.root_index)
         if path is not None:
             r = self.skeleton.root_index
-            pos = pos + (np.asarray(path, np.float64) - pos[:, :, r])[:, :, None]
+            pos = carry_root(pos, path, r)
         pos[:, 0] = keys[1]
         pos[:, N] = keys[2]
         return pos
