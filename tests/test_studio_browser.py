@@ -1,7 +1,8 @@
 """keydance studio end to end in real Chromium (Debian's chromium and chromium-driver, driven by
-Selenium): load a clip, place three keys, move a speed slider and see the drawn dance change,
-export BVH and read it back, and save a screenshot to docs/studio.png. Skips where the
-``studio`` extra, Selenium, Chromium or chromedriver is missing."""
+Selenium): load a clip, place three keys, move the right arm's speed slider and see the drawn
+dance change, export BVH and read it back, save a screenshot to docs/studio.png, then reload the
+page and find the whole edit again. Skips where the ``studio`` extra, Selenium, Chromium or
+chromedriver is missing."""
 
 from __future__ import annotations
 
@@ -144,5 +145,17 @@ def test_studio_end_to_end(server, browser):
     assert m.num_frames == 101 and m.num_joints >= 21
     SHOT.parent.mkdir(exist_ok=True)
     d.save_screenshot(str(SHOT))
+    # a reload loses nothing: the keys, the slider and the dance come back from the browser's storage
+    edited = body.get_attribute("data-dance")
+    d.refresh()
+
+    def back():
+        now = d.find_element("tag name", "body")
+        return _ready(d) and now.get_attribute("data-keys") == "3" and now.get_attribute("data-dance") == edited
+
+    _wait(back, what="the edit after a reload")
+    stored = d.execute_script("return window.keydanceStudio.state.project")
+    assert [k["frame"] for k in stored["keys"]] == [100, 150, 200]
+    assert stored["keys"][1]["segment"]["speeds"] == {"right_arm": 1.8}
     errors = [e for e in d.get_log("browser") if e["level"] == "SEVERE"]
     assert not errors, errors
