@@ -26,6 +26,7 @@ from keydance.errors import KeydanceError
 from keydance.model.controls import DEFAULT_LEVEL, FACTOR_MODES, LEVELS, PATH_MODES  # noqa: F401 - this module's API
 from keydance.skeleton import NUM_PARTS
 from keydance.synthesis import controls
+from keydance.synthesis.paths import line_path
 
 
 def check_level(level: str, source=None) -> str:
@@ -35,9 +36,9 @@ def check_level(level: str, source=None) -> str:
 
 
 def straight_line(root1: np.ndarray, root2: np.ndarray, length: int) -> np.ndarray:
-    """(N+1, 3): the frame-uniform straight line from root1 to root2 (both ends exact)."""
-    a = np.linspace(0.0, 1.0, length + 1)[:, None]
-    return np.asarray(root1, np.float64) * (1.0 - a) + np.asarray(root2, np.float64) * a
+    """(N+1, 3): the frame-uniform straight line from root1 to root2 (both ends exact;
+    ``paths.line_path`` of the two keys)."""
+    return line_path(np.stack([root1, root2]).astype(np.float64), np.array([0, int(length)]))
 
 
 @dataclass
@@ -132,7 +133,7 @@ def resolve_request(keys, key_frames: np.ndarray, skel, key_facing: np.ndarray, 
     part_factors, velocity_curve, velocity_scale, part_scale = factor_options
     if trajectory is None and clip_path is None:
         path_mode, spec = "none", "predicted by the model"
-    elif spec.startswith("clip") or "jump" in spec or "squat" in spec or not _is_drawn(spec):
+    elif "jump" in spec or "squat" in spec or not _is_drawn(spec):  # the clip's, a file's, a height profile
         path_mode = "exact"
     else:
         path_mode = "rough"
