@@ -347,7 +347,7 @@ def _optimizer(params, cfg: TransformerConfig):
 FAMILY = ModelFamily(
     kind=KIND,
     config_from_dict=TransformerConfig.from_dict,
-    build_net=lambda cfg, skel: _build(cfg, skel),
+    build_net=_build,
     optimizer=_optimizer,
     losses=transformer_losses,
     beta=lambda cfg, cur, epoch: 0.0,  # nothing is fed back: no scheduled sampling
