@@ -95,14 +95,20 @@ def interpolate(motion: Motion, k1: int, length: int) -> np.ndarray:
     return interpolate_batch(motion, [k1], length)[0]
 
 
-def predict(motion: Motion, requests: Sequence[tuple[int, int]]) -> np.ndarray:
-    """The evaluation interface (``keydance.evaluate.PredictFn``): requests are (k1, N) pairs of
-    one length N; returns (B, N+1, J, 3)."""
+def one_length(requests: Sequence[tuple[int, int]]) -> tuple[np.ndarray, int]:
+    """(k1 (B,), N) of evaluation requests, (k1, N) pairs that must share one length N (a
+    ``keydance.evaluate.PredictFn`` is called per length)."""
     req = np.asarray(requests, dtype=int).reshape(-1, 2)
     lengths = np.unique(req[:, 1])
     if len(lengths) != 1:
         raise KeydanceError(f"one call predicts transitions of one length, got lengths {lengths.tolist()}")
-    return interpolate_batch(motion, req[:, 0], int(lengths[0]))
+    return req[:, 0], int(lengths[0])
+
+
+def predict(motion: Motion, requests: Sequence[tuple[int, int]]) -> np.ndarray:
+    """The evaluation interface (``keydance.evaluate.PredictFn``): requests are (k1, N) pairs of
+    one length N; returns (B, N+1, J, 3)."""
+    return interpolate_batch(motion, *one_length(requests))
 
 
 def predict_at(level: str):

@@ -47,6 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from keydance.baselines.interpolation import one_length
 from keydance.errors import KeydanceError
 from keydance.features import Features, compute_features, motion_features, positions_from_features
 from keydance.kinematics import carry_root, shortest_turn
@@ -273,7 +274,7 @@ class MotionMatching:
 
         requests: (k1, N) pairs of one N. Returns (starts (B, K) database-frame indices of the
         matches' k1, nearest first; distances (B, K) in normalised feature units)."""
-        k1, length = _requests(requests)
+        k1, length = one_length(requests)
         _, local, root, facing = self._query(motion, k1, length)
         return self._nearest(local, root, facing, length, k)
 
@@ -353,7 +354,7 @@ class MotionMatching:
     def predict(self, motion: Motion, requests: Sequence[tuple[int, int]]) -> np.ndarray:
         """The evaluation interface (``keydance.evaluate.PredictFn``) at the ``keys`` and
         ``sketch`` levels: the bent matches' own root path. Returns (B, N+1, J, 3)."""
-        k1, length = _requests(requests)
+        k1, length = one_length(requests)
         return self.predict_batch(motion, k1, length)
 
     def predict_fn(self, level: str = "recorded"):
@@ -366,7 +367,7 @@ class MotionMatching:
             return self.predict
 
         def on_path(motion: Motion, requests: Sequence[tuple[int, int]]) -> np.ndarray:
-            k1, length = _requests(requests)
+            k1, length = one_length(requests)
             r = self.skeleton.root_index
             root = motion.select([self.skeleton.joints[r]])[:, 0]  # (T, 3): only the root path is read
             return self.predict_batch(motion, k1, length, path=root[k1[:, None] + np.arange(length + 1)])
@@ -383,11 +384,3 @@ def _checkpoint_name(name: str, split: dict[str, str]) -> str | None:
     stem = re.sub(r"-[0-9a-f]{6}$", "", name)
     hits = [n for n in split if re.sub(r"-[0-9a-f]{6}$", "", n) == stem]
     return hits[0] if len(hits) == 1 else None
-
-
-def _requests(requests: Sequence[tuple[int, int]]) -> tuple[np.ndarray, int]:
-    req = np.asarray(requests, dtype=int).reshape(-1, 2)
-    lengths = np.unique(req[:, 1])
-    if len(lengths) != 1:
-        raise KeydanceError(f"one call predicts transitions of one length, got lengths {lengths.tolist()}")
-    return req[:, 0], int(lengths[0])
