@@ -11,7 +11,7 @@ import numpy as np
 
 from keydance.errors import KeydanceError
 from keydance.skeleton import PART_NAMES, Skeleton
-from keydance.studio.clips import safe_id
+from keydance.studio.clips import unique_id
 from keydance.studio.errors import StudioError
 
 
@@ -32,10 +32,7 @@ class Checkpoints:
             p = Path(p)
             if not p.is_file():
                 raise KeydanceError("checkpoint not found", p)
-            name, n = safe_id(p.stem), 2
-            base = name
-            while name in self.entries:
-                name, n = f"{base}-{n}", n + 1
+            name = unique_id(p.stem, self.entries)
             self.entries[name] = CheckpointEntry(name, p.resolve())
         if not self.entries:
             raise KeydanceError("no checkpoint: pass --checkpoint CK")

@@ -51,6 +51,15 @@ def safe_id(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.\-]+", "_", text).strip("._") or "clip"
 
 
+def unique_id(text: str, taken) -> str:
+    """``safe_id(text)``, with ``-2``, ``-3``, ... appended while it is in ``taken``."""
+    base = name = safe_id(text)
+    n = 2
+    while name in taken:
+        name, n = f"{base}-{n}", n + 1
+    return name
+
+
 def _inside(path: Path, root: Path) -> bool:
     """Whether ``path``, links resolved, is ``root`` or under it."""
     try:
@@ -80,10 +89,7 @@ class Clips:
             p = Path(p)
             if not p.exists():
                 raise KeydanceError("clip or folder not found", p)
-            name = safe_id(p.resolve().name)
-            base, n = name, 2
-            while name in self.roots:
-                name, n = f"{base}-{n}", n + 1
+            name = unique_id(p.resolve().name, self.roots)
             self.roots[name] = p.resolve()
             if is_clip_path(p):
                 self.entries[name] = ClipEntry(name, p.name if p.is_dir() else p.stem, p.resolve())
