@@ -40,8 +40,8 @@ def main() -> int:
 
     from keydance.checkpoint import build_model, load_checkpoint
     from keydance.errors import KeydanceError
-    from keydance.evaluate.chains import (format_chains, interpolation_fill, model_fill, score_chains,
-                                          spline_fill, split_clips)
+    from keydance.evaluate.chains import format_chains, interpolation_fill, model_fill, score_chains, spline_fill
+    from keydance.data.cache import split_clips
     from keydance.io import load_motion
 
     torch.set_num_threads(args.threads)

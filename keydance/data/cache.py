@@ -11,6 +11,8 @@ import hashlib
 import json
 import logging
 import os
+import re
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -65,6 +67,24 @@ def clip_stem(path: str | os.PathLike) -> str:
     """A clip's name as the splits record it: a folder's name, a file's stem."""
     path = Path(path)
     return path.name if path.is_dir() else path.stem
+
+
+def split_stems(ck: dict, which: str) -> set[str]:
+    """The stems (as ``--data`` holds them) of the clips a loaded checkpoint assigns to ``which``
+    ("train", "val" or "test"). Older checkpoints name cache clips with a short path hash
+    (DANCE_C_2-32fdcd); it is dropped."""
+    return {re.sub(r"-[0-9a-f]{6}$", "", n) for n, sp in (ck.get("split") or {}).items() if sp == which}
+
+
+def split_clips(ck: dict, data: Sequence[str | os.PathLike], which: str = "test") -> list[Path]:
+    """The clips under ``data`` that a loaded checkpoint assigns to ``which`` ("train", "val" or
+    "test", by ``split_stems``); none is an error naming the folders."""
+    stems = split_stems(ck, which)
+    files = [f for f in find_clips(list(data)) if clip_stem(f) in stems]
+    if not files:
+        name = {"val": "validation"}.get(which, which)
+        raise KeydanceError(f"none of the checkpoint's {name} clips is in {', '.join(map(str, data))}")
+    return files
 
 
 def _clip_name(path: Path, taken: set[str]) -> str:

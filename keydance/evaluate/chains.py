@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
 
 import numpy as np
 
@@ -264,15 +263,3 @@ def format_chains(results: Mapping[str, Mapping]) -> str:
     lines.append("Chains scored: " + ", ".join(f"G={g}: {first[g]['count']} ({first[g]['frames']} in-between frames each)"
                                                for g in gaps) + ". Errors in cm, in-between frames only.")
     return "\n".join(lines)
-
-
-def split_clips(ck: dict, data: Sequence[str | Path], which: str = "test") -> list[Path]:
-    """The clips under ``data`` that a loaded checkpoint assigns to ``which`` (its stored split)."""
-    from keydance.data.cache import clip_stem, find_clips
-    from keydance.evaluate.protocol import split_stems
-
-    stems = split_stems(ck, which)
-    files = [f for f in find_clips(list(data)) if clip_stem(f) in stems]
-    if not files:
-        raise KeydanceError(f"none of the checkpoint's {which} clips is in {', '.join(map(str, data))}")
-    return files

@@ -6,12 +6,10 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from pathlib import Path
 
 from keydance.baselines.matching import MotionMatching
-from keydance.data.cache import clip_stem, find_clips
-from keydance.errors import KeydanceError
-from keydance.evaluate.protocol import _prepare, evaluate_method, split_stems
+from keydance.data.cache import split_clips
+from keydance.evaluate.protocol import _prepare, evaluate_method
 from keydance.io import load_motion
 from keydance.motion import Motion
 from keydance.skeleton import Skeleton
@@ -39,8 +37,4 @@ def choose_k(matcher: MotionMatching, clips: Sequence[Motion], ks: Sequence[int]
 def validation_clips(ck: dict, data_paths: Sequence[str | os.PathLike]) -> list[Motion]:
     """The checkpoint's validation clips (split "val") under ``data_paths``, loaded on its skeleton."""
     skel = Skeleton.from_dict(ck["skeleton"])
-    stems = split_stems(ck, "val")
-    files = [f for f in find_clips(list(data_paths)) if clip_stem(f) in stems]
-    if not files:
-        raise KeydanceError("none of the checkpoint's validation clips is in the data")
-    return [load_motion(Path(f), skeleton=skel) for f in files]
+    return [load_motion(f, skeleton=skel) for f in split_clips(ck, data_paths, "val")]

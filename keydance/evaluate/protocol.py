@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from keydance.data.cache import clip_stem
+from keydance.data.cache import clip_stem, split_clips, split_stems  # noqa: F401 - split_clips: this module's API
 from keydance.errors import KeydanceError
 from keydance.evaluate import DEFAULT_METHODS, FOLLOW_CHOICES, LENGTHS, METHODS, SPLITS, STRIDE
 from keydance.metrics import DELTA_R, DELTA_V, aggregate, concat, transition_metrics
@@ -179,17 +179,8 @@ def predict_fn_for(method: str, checkpoint: str | os.PathLike | None = None, fol
     from keydance.synthesis.inference import model_predict_fn
 
     net, _, skel = build_model(ck)
-    try:
-        return model_predict_fn(net, skel, follow=follow, level=level), skel
-    except KeydanceError as err:
-        raise KeydanceError(err.message, checkpoint) from None
-
-
-def split_stems(ck: dict, which: str) -> set[str]:
-    """The stems (as ``--data`` holds them) of the clips a loaded checkpoint assigns to ``which``
-    ("train", "val" or "test"). Older checkpoints name cache clips with a short path hash
-    (DANCE_C_2-32fdcd); it is dropped."""
-    return {re.sub(r"-[0-9a-f]{6}$", "", n) for n, sp in (ck.get("split") or {}).items() if sp == which}
+    check_serves(net, level, checkpoint)
+    return model_predict_fn(net, skel, follow=follow, level=level), skel
 
 
 def _checkpoint_labels(paths: Sequence[str | os.PathLike]) -> list[str]:
@@ -234,10 +225,7 @@ def _checkpoint_rows(checkpoints: Sequence[str | os.PathLike], follow: str, spli
         else:
             net, _, skel = build_model(ck)
             for level in levels:
-                try:
-                    check_serves(net, level)
-                except KeydanceError as err:
-                    raise KeydanceError(str(err.args[0]) if err.args else str(err), path) from None
+                check_serves(net, level, path)
                 at = level_suffix(level, levels)
                 if follow in ("off", "both"):
                     rows[f"{label} (network only){at}"] = model_predict_fn(net, skel, follow=False, level=level)
